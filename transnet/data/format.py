@@ -1,0 +1,155 @@
+"""On-disk layouts of expert datasets and scenario sets (see docs/ARCHITECTURE.md for the tables).
+
+Both are deterministic ``.npz`` files written with ``transnet.io.save_npz``. Reading validates keys, dtypes
+and shapes so that a malformed file fails with one line naming the file and the key.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from transnet.errors import TransnetError
+from transnet.io import load_npz, meta_array, meta_of, save_npz
+
+FORMAT_VERSION = 1
+
+# key -> (dtype, number of dimensions)
+DATASET_KEYS = {
+    "maps": (np.uint8, 3),
+    "images": (np.uint8, 3),
+    "traj_env": (np.int32, 1),
+    "traj_start": (np.int32, 1),
+    "traj_goal": (np.int32, 1),
+    "traj_b0": (np.float32, 3),
+    "traj_offset": (np.int64, 1),
+    "traj_len": (np.int32, 1),
+    "traj_success": (np.bool_, 1),
+    "traj_collisions": (np.int32, 1),
+    "step_state": (np.int32, 1),
+    "step_action": (np.int8, 1),
+    "step_obs": (np.uint8, 1),
+    "step_image": (np.int32, 1),
+}
+SCENARIO_KEYS = {
+    "maps": (np.uint8, 3),
+    "scen_env": (np.int32, 1),
+    "scen_start": (np.int32, 1),
+    "scen_goal": (np.int32, 1),
+    "scen_b0": (np.float32, 3),
+    "scen_seed": (np.uint64, 1),
+}
+SCENARIO_OPTIONAL_KEYS = {"gates": (np.int32, 2), "scen_swaps": (np.bool_, 2)}
+META_REQUIRED = ("domain", "H", "W", "p_move", "p_obs", "limit")
+
+
+@dataclass
+class TrajectoryDataset:
+    """Expert trajectories, flat and ragged (QN style). Shapes as in DATASET_KEYS; ``meta`` is a dict."""
+
+    meta: dict
+    maps: np.ndarray
+    images: np.ndarray
+    traj_env: np.ndarray
+    traj_start: np.ndarray
+    traj_goal: np.ndarray
+    traj_b0: np.ndarray
+    traj_offset: np.ndarray
+    traj_len: np.ndarray
+    traj_success: np.ndarray
+    traj_collisions: np.ndarray
+    step_state: np.ndarray
+    step_action: np.ndarray
+    step_obs: np.ndarray
+    step_image: np.ndarray
+
+    @property
+    def num_trajectories(self) -> int:
+        return len(self.traj_len)
+
+    @property
+    def num_envs(self) -> int:
+        return len(self.maps)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "meta"}
+
+
+@dataclass
+class ScenarioSet:
+    """Evaluation scenarios shared by every agent. Shapes as in SCENARIO_KEYS (+ optional gate keys)."""
+
+    meta: dict
+    maps: np.ndarray
+    scen_env: np.ndarray
+    scen_start: np.ndarray
+    scen_goal: np.ndarray
+    scen_b0: np.ndarray
+    scen_seed: np.ndarray
+    gates: np.ndarray | None = None
+    scen_swaps: np.ndarray | None = None
+
+    @property
+    def num_scenarios(self) -> int:
+        return len(self.scen_start)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "meta"}
+        return {k: v for k, v in out.items() if v is not None}
+
+
+def _check(path, arrays: dict, spec: dict, optional: dict = {}) -> dict:
+    for key, (dtype, ndim) in {**spec, **{k: v for k, v in optional.items() if k in arrays}}.items():
+        if key not in arrays:
+            raise TransnetError(f"{path}: missing key {key!r}")
+        a = arrays[key]
+        if a.dtype != dtype or a.ndim != ndim:
+            raise TransnetError(
+                f"{path}: key {key!r} has dtype {a.dtype} and {a.ndim} dims; expected {np.dtype(dtype)} with {ndim}"
+            )
+    meta = meta_of(arrays, path)
+    missing = [k for k in META_REQUIRED if k not in meta]
+    if missing:
+        raise TransnetError(f"{path}: meta lacks {missing}")
+    return meta
+
+
+def _cast(arrays: dict, spec: dict) -> dict:
+    return {k: np.ascontiguousarray(arrays[k], dtype=spec[k][0]) for k in spec if arrays.get(k) is not None}
+
+
+def write_dataset(path: str | Path, ds: TrajectoryDataset) -> None:
+    arrays = _cast(ds.arrays(), DATASET_KEYS)
+    meta = {**ds.meta, "format": "transnet-dataset", "format_version": FORMAT_VERSION}
+    _check(path, {**arrays, "meta": meta_array(meta)}, DATASET_KEYS)
+    save_npz(path, {**arrays, "meta": meta_array(meta)})
+
+
+def read_dataset(path: str | Path) -> TrajectoryDataset:
+    arrays = load_npz(path)
+    meta = _check(path, arrays, DATASET_KEYS)
+    if meta.get("format") != "transnet-dataset":
+        raise TransnetError(f"{path}: not a transnet dataset (meta.format = {meta.get('format')!r})")
+    n = len(arrays["traj_len"])
+    if arrays["traj_b0"].shape[0] != n or arrays["traj_b0"].shape[1:] != (meta["H"], meta["W"]):
+        raise TransnetError(f"{path}: key 'traj_b0' has shape {arrays['traj_b0'].shape}; expected ({n}, H, W)")
+    return TrajectoryDataset(meta=meta, **{k: arrays[k] for k in DATASET_KEYS})
+
+
+def write_scenarios(path: str | Path, sc: ScenarioSet) -> None:
+    spec = {**SCENARIO_KEYS, **SCENARIO_OPTIONAL_KEYS}
+    arrays = _cast(sc.arrays(), spec)
+    meta = {**sc.meta, "format": "transnet-scenarios", "format_version": FORMAT_VERSION}
+    _check(path, {**arrays, "meta": meta_array(meta)}, SCENARIO_KEYS, SCENARIO_OPTIONAL_KEYS)
+    save_npz(path, {**arrays, "meta": meta_array(meta)})
+
+
+def read_scenarios(path: str | Path) -> ScenarioSet:
+    arrays = load_npz(path)
+    meta = _check(path, arrays, SCENARIO_KEYS, SCENARIO_OPTIONAL_KEYS)
+    if meta.get("format") != "transnet-scenarios":
+        raise TransnetError(f"{path}: not a transnet scenario set (meta.format = {meta.get('format')!r})")
+    keys = list(SCENARIO_KEYS) + [k for k in SCENARIO_OPTIONAL_KEYS if k in arrays]
+    return ScenarioSet(meta=meta, **{k: arrays[k] for k in keys})
