@@ -64,7 +64,7 @@ def save_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray]) -> None:
                 info = zipfile.ZipInfo(f"{key}.npy", date_time=_FIXED_DATE)
                 info.external_attr = 0o644 << 16
                 with zf.open(info, "w", force_zip64=True) as fh:
-                    np.lib.format.write_array(fh, np.ascontiguousarray(arr), allow_pickle=False)
+                    np.lib.format.write_array(fh, arr, allow_pickle=False)
 
 
 def load_npz(path: str | os.PathLike, required: Iterable[str] = ()) -> dict[str, np.ndarray]:
@@ -86,7 +86,7 @@ def load_npz(path: str | os.PathLike, required: Iterable[str] = ()) -> dict[str,
 def meta_of(arrays: Mapping[str, np.ndarray], path: str | os.PathLike = "<arrays>") -> dict:
     """Decode the JSON ``meta`` entry that every dataset/scenario file carries."""
     try:
-        return json.loads(str(arrays["meta"]))
+        return json.loads(str(np.asarray(arrays["meta"]).reshape(-1)[0]))
     except (KeyError, json.JSONDecodeError) as exc:
         raise TransnetError(f"{path}: key 'meta' missing or not JSON ({exc})") from None
 

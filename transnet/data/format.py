@@ -117,7 +117,7 @@ def _check(path, arrays: dict, spec: dict, optional: dict = {}) -> dict:
 
 
 def _cast(arrays: dict, spec: dict) -> dict:
-    return {k: np.ascontiguousarray(arrays[k], dtype=spec[k][0]) for k in spec if arrays.get(k) is not None}
+    return {k: np.asarray(arrays[k], dtype=spec[k][0]) for k in spec if arrays.get(k) is not None}
 
 
 def write_dataset(path: str | Path, ds: TrajectoryDataset) -> None:
