@@ -260,3 +260,39 @@ def test_cli_errors_leave_no_output(tmp_path, stochastic_set, capsys):
     assert run_cli(["--scenarios", stochastic_set, "--agent", "expert", "--repeats", 0, *base]) == 2
     assert run_cli(["--scenarios", stochastic_set, "--agent", "network", "--exact-expert", *base]) == 2
     assert not ep.exists() and not su.exists()
+
+
+# ---------------------------------------------------------------- dynamic mazes
+
+
+class SwapRecorder(Scripted):
+    """Scripted, and records which episodes were told that their image changed (and the image they saw)."""
+
+    def reset(self, sim):
+        super().reset(sim)
+        self.changes = np.zeros(sim.num, dtype=np.int64)
+        self.images = [sim.images.copy()]
+
+    def images_changed(self, sim, changed):
+        self.changes += changed
+        self.images.append(sim.images.copy())
+
+
+def test_dynamic_maze_sets_swap_gates_for_the_agent():
+    from transnet.domains.dynmaze import build_scenarios
+    from transnet.domains.registry import get_domain
+
+    sc = build_scenarios(get_domain("dynmaze_v2", p_move=1.0, p_obs=1.0), envs=3, per_env=2, seed=5)
+    agent = SwapRecorder([4])  # stays on its lattice cell, never on a gate: every attempt swaps
+    sim, skel = build_sim(sc, repeats=2)
+    assert sim.gates is not None and sim.gates.attempts.shape == (12, sc.meta["limit"] + 1)
+    assert np.array_equal(sim.gates.attempts[0], sim.gates.attempts[1])  # repeats share the schedule
+    res = evaluate(agent, sc, repeats=2)
+    assert not res.success.any()
+    expected = sc.scen_swaps[np.repeat(np.arange(6), 2), 1:sc.meta["limit"]].sum(axis=1)
+    assert np.array_equal(agent.changes, expected)
+    # V2 image: the open gate carries the marking 2, and it moves with the swaps
+    first = agent.images[0]
+    gate_a = sc.gates[sc.scen_env[0], 0]
+    assert first[0].reshape(-1)[gate_a] == 2
+    assert any(not np.array_equal(first, later) for later in agent.images[1:])

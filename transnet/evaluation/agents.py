@@ -160,7 +160,20 @@ def load_authors(path: str | Path):
 
 
 def make_expert(sc, exact_expert: bool = False):
-    """The QMDP expert on the scenario set's true model (it implements the Agent protocol itself)."""
+    """The expert row's agent for scenario set ``sc`` (both experts implement the Agent protocol themselves).
+
+    Dynamic maze V2: the expert over (cell, gate state) of ``transnet.expert_dynamic`` (it does not replan at
+    swaps). Every other domain, V1 included (it replans at swaps): the 2-D QMDP expert of ``transnet.expert``.
+    """
+    from transnet.domains.registry import get_domain
+
+    variant = sc.meta.get("image_variant") or get_domain(str(sc.meta["domain"])).image_variant
+    if variant == "v2":
+        if exact_expert:
+            raise TransnetError("--exact-expert: the exact (QN) expert is 2-D only; the V2 expert has no such variant")
+        from transnet.expert_dynamic import DynamicExpert
+
+        return DynamicExpert()
     try:
         from transnet.expert import QMDPExpert
     except ImportError as exc:

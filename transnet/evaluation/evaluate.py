@@ -6,7 +6,8 @@ scenario's stored seed ``scen_seed`` (so ``--repeats 1`` is exactly the stored s
 schedule belongs to the scenario and every agent must see the same one (SPEC §6).
 
 Dynamic-maze sets carry ``gates`` (E, 2) and ``scen_swaps`` (N, limit + 1); the two map variants of each
-environment (gate A open / gate B open) and their network images come from ``transnet.domains.dynmaze``.
+environment (gate A open / gate B open) and their network images come from ``transnet.domains.dynmaze.gates_for``
+(image variant and V2 marking from the set's meta).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from tqdm import tqdm
 
 from transnet.data.format import ScenarioSet
 from transnet.domains.registry import DomainSpec
-from transnet.domains.sim import Agent, BatchSim, Gates, rollout
+from transnet.domains.sim import Agent, BatchSim, rollout
 from transnet.errors import TransnetError
 from transnet.seeding import derive_seed
 
@@ -60,16 +61,6 @@ def k_iterations(sc: ScenarioSet, k: int | None = None) -> int:
     return DomainSpec.k_iterations(int(sc.meta["H"]), int(sc.meta["W"]))
 
 
-def _gate_variants(sc: ScenarioSet) -> tuple[np.ndarray, np.ndarray]:
-    """Hook: (grids (E, 2, H, W), images (E, 2, H, W)) uint8 for gate A open / gate B open, from dynmaze."""
-    try:
-        from transnet.domains import dynmaze
-    except ImportError:
-        raise TransnetError(f"scenario set of domain {sc.meta.get('domain')!r} has gates, but "
-                            f"transnet.domains.dynmaze is not available") from None
-    return dynmaze.gate_variants(sc.maps, sc.gates, sc.meta)
-
-
 def build_sim(sc: ScenarioSet, repeats: int = 1, select: np.ndarray | None = None) -> tuple[BatchSim, EpisodeResults]:
     """A ``BatchSim`` of every (scenario, repeat) episode (or the scenarios in ``select``), plus the results
     skeleton holding their indices and seeds."""
@@ -93,9 +84,9 @@ def build_sim(sc: ScenarioSet, repeats: int = 1, select: np.ndarray | None = Non
     if sc.gates is not None:
         if sc.scen_swaps is None or sc.scen_swaps.shape != (n_scen, limit + 1):
             raise TransnetError(f"scenario set with gates needs key 'scen_swaps' of shape ({n_scen}, {limit + 1})")
-        grids2, images2 = _gate_variants(sc)
-        gates = Gates(cells=sc.gates[env].astype(np.int64), grids=grids2[env], images=images2[env],
-                      attempts=sc.scen_swaps[ep_scen])
+        from transnet.domains.dynmaze import gates_for
+
+        gates = gates_for(sc, ep_scen)
     sim = BatchSim.create(
         grids=sc.maps[env], starts=sc.scen_start[ep_scen], goals=sc.scen_goal[ep_scen], b0=sc.scen_b0[ep_scen],
         p_move=float(sc.meta["p_move"]), p_obs=float(sc.meta["p_obs"]), limit=limit, seeds=seeds, gates=gates,

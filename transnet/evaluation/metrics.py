@@ -15,8 +15,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from statistics import NormalDist
+
 import numpy as np
-from scipy import stats
 
 from transnet.errors import TransnetError
 from transnet.seeding import generator
@@ -44,7 +45,7 @@ def wilson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
     """Wilson score interval of a binomial proportion k / n, as fractions in [0, 1]."""
     if n <= 0:
         return float("nan"), float("nan")
-    z = stats.norm.ppf(0.5 + level / 2.0)
+    z = NormalDist().inv_cdf(0.5 + level / 2.0)
     p = k / n
     denom = 1.0 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
@@ -66,7 +67,9 @@ def mean_ci(x: np.ndarray, method: str = "bootstrap", level: float = 0.95, seed:
     if n == 1:
         return Interval(mean, float("nan"), float("nan"))
     if method == "t":
-        half = stats.t.ppf(0.5 + level / 2.0, n - 1) * x.std(ddof=1) / np.sqrt(n)
+        from scipy.special import stdtrit  # Student-t quantile; scipy.stats costs ~1 s to import
+
+        half = stdtrit(n - 1, 0.5 + level / 2.0) * x.std(ddof=1) / np.sqrt(n)
         return Interval(mean, mean - float(half), mean + float(half))
     if method == "bootstrap":
         # all resamples at once: (resamples, n) indices; the stream depends only on (seed, n)
