@@ -1,0 +1,369 @@
+"""Imitation training of QMDP-Net / TransNet with QN's schedule (SPEC §5), resumable bit for bit.
+
+Output directory:
+    config.json            resolved TrainConfig + ModelConfig + data sha256 (+ runtime, not compared)
+    log.csv                epoch, seconds, train_loss, valid_loss, lr, decays, best_epoch, stage
+    best.pt                best weights so far; at the end the converged policy
+    snapshots/epoch_NNNN.pt current weights after every ``snapshot_every`` epochs
+    resume/state.pt        everything needed to continue after the last completed epoch
+
+Epochs are counted as *epochs completed* (the first epoch is 1) in the log and in checkpoints.
+After every epoch the outputs are written first and ``resume/state.pt`` last, each atomically, so
+a run killed at any moment restarts from the last completed epoch and redoes the same computation.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from transnet.errors import TransnetError
+from transnet.io import atomic_write_json, atomic_write_text
+from transnet.seeding import derive_seed
+from transnet.training import checkpoint as ckpt
+from transnet.training.config import (RuntimeConfig, TrainConfig, file_sha256, first_difference, identity,
+                                      read_run_record, run_record)
+from transnet.training.data import TrajectoryData, load_dataset, split_by_env
+from transnet.training.optim import TF1RMSProp, clip_grad_global_norm_
+from transnet.training.schedule import PlateauSchedule
+from transnet.training.streams import (BlockBatches, TrainStreams, block_counts, effective_lengths,
+                                       gather_blocks, validation_plan)
+
+LOG_COLUMNS = ("epoch", "seconds", "train_loss", "valid_loss", "lr", "decays", "best_epoch", "stage")
+STATE_FORMAT = 1
+_INIT_KEY = 7002  # seeding key of the weight initialisation
+
+ModelFactory = Callable[[dict, int], torch.nn.Module]  # (ModelConfig dict, init seed) -> network
+
+
+def default_model_factory(model_config: dict, seed: int) -> torch.nn.Module:
+    from transnet.models import build_model  # lazy: keeps `--help` light
+    from transnet.models.config import ModelConfig
+
+    return build_model(ModelConfig.from_dict(model_config), seed=seed)
+
+
+def _image_variant(meta: dict) -> str | None:
+    if meta.get("image_variant"):
+        return str(meta["image_variant"])
+    from transnet.domains.registry import DOMAINS
+
+    spec = DOMAINS.get(str(meta.get("domain")))
+    return spec.image_variant if spec else None
+
+
+def resolve_model_config(cfg: TrainConfig, data: TrajectoryData) -> dict:
+    """The ModelConfig for this dataset (as a dict); rejects model/dataset combinations that cannot work."""
+    from transnet.models.config import ModelConfig
+
+    vmax, domain, v2 = data.max_image_value, str(data.meta.get("domain")), _image_variant(data.meta) == "v2"
+    if v2 and vmax < 2:
+        raise TransnetError(f"{data.path}: domain {domain} has V2 images, but these are binary (no value 2)")
+    max_feature = cfg.max_feature if cfg.max_feature is not None else (2 if v2 or vmax >= 2 else 1)
+    if vmax > max_feature:
+        raise TransnetError(f"{data.path}: images hold value {vmax} but the model was configured for max_feature "
+                            f"{max_feature} (|C| = {(max_feature + 1) ** 4}); use max_feature {vmax}")
+    if max_feature == 2 and vmax < 2 and (cfg.model == "transnet" or cfg.image_encoding == "onehot"):
+        raise TransnetError(f"{data.path}: max_feature 2 (an 81-class TransNet / 3-channel images) needs V2 images "
+                            f"with values 0/1/2, but this {domain} dataset has binary images")
+    return ModelConfig(kind=cfg.model, hidden=cfg.hidden, max_feature=max_feature, exact_belief=cfg.exact_belief,
+                       k_iterations=cfg.k_iterations, image_encoding=cfg.image_encoding).to_dict()
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise TransnetError("--device cuda: no CUDA device is available")
+    return torch.device(name)
+
+
+@dataclass
+class StageFeed:
+    """What one curriculum stage trains on (training streams are created from these)."""
+
+    lim_traj_len: int
+    train_trajs: np.ndarray  # (Nt,) dataset indices with >= 1 training pair
+    train_blocks: np.ndarray  # (Nt,)
+    valid: BlockBatches  # the fixed validation pass
+
+
+@dataclass
+class TrainResult:
+    out_dir: Path
+    epochs: int  # total epochs run
+    best_epoch: int
+    best_valid_loss: float
+    reason: str  # "schedule" (decays exhausted) | "max_epochs"
+    resumed_from: int  # epochs already completed when this call started
+
+
+class Trainer:
+    """Validates everything at construction (nothing is written); ``run()`` trains or resumes."""
+
+    def __init__(self, cfg: TrainConfig, out_dir: str | Path, runtime: RuntimeConfig = RuntimeConfig(),
+                 model_factory: ModelFactory | None = None):
+        self.cfg, self.runtime, self.out = cfg, runtime, Path(out_dir)
+        self.model_factory = model_factory or default_model_factory
+        self.data = load_dataset(cfg.data)
+        self.data_sha256 = file_sha256(cfg.data)
+        self.model_config = resolve_model_config(cfg, self.data)
+        self.device = resolve_device(runtime.device)
+        train_idx, valid_idx = split_by_env(self.data, cfg.train_fraction)
+        # QN trains on the expert's successful trajectories only (`valids`)
+        train_idx = train_idx[self.data.traj_success[train_idx]]
+        valid_idx = valid_idx[self.data.traj_success[valid_idx]]
+        self.stages = [self._stage_feed(lim, train_idx, valid_idx) for lim in cfg.curriculum]
+        self.record = run_record(cfg, self.model_config, self.data_sha256, runtime, str(self.device))
+        if (self.out / "config.json").is_file():
+            old = read_run_record(self.out / "config.json")
+            diff = first_difference(identity(old), identity(self.record))
+            if diff:
+                raise TransnetError(f"{self.out}: holds a run with a different configuration ({diff}); "
+                                    "use a fresh --out-dir")
+
+    def _stage_feed(self, lim: int, train_idx: np.ndarray, valid_idx: np.ndarray) -> StageFeed:
+        cfg, data = self.cfg, self.data
+        feeds = []
+        for name, idx in (("training", train_idx), ("validation", valid_idx)):
+            eff = effective_lengths(data, idx, lim)
+            keep = eff > 0
+            if not keep.any():
+                raise TransnetError(f"{data.path}: no successful {name} trajectory with a training pair")
+            feeds.append((idx[keep], block_counts(eff[keep], cfg.bptt_steps)))
+        (tt, tb), (vt, vb) = feeds
+        if int(tb.sum()) < cfg.batch_size:
+            raise TransnetError(f"{data.path}: the training split has {int(tb.sum())} blocks of {cfg.bptt_steps} "
+                                f"steps, fewer than one batch of {cfg.batch_size} streams")
+        valid = gather_blocks(data, validation_plan(vt, vb, cfg.batch_size), cfg.bptt_steps, lim)
+        return StageFeed(lim_traj_len=lim, train_trajs=tt, train_blocks=tb, valid=valid)
+
+    # --- tensors ----------------------------------------------------------------------------------
+
+    def _to_device(self, b: BlockBatches) -> dict[str, torch.Tensor]:
+        dev = self.device
+        return {"traj": torch.from_numpy(b.traj).to(dev), "image": torch.from_numpy(b.image).to(dev),
+                "isstart": torch.from_numpy(b.isstart).to(dev), "actions": torch.from_numpy(b.actions).to(dev),
+                "obs": torch.from_numpy(b.obs).to(dev), "labels": torch.from_numpy(b.labels).to(dev),
+                "weights": torch.from_numpy(b.weights).to(dev)}
+
+    def _forward(self, model, batches: dict, i: int, belief: torch.Tensor):
+        """One block of B streams: (summed weighted CE, new belief (B,H,W))."""
+        traj = batches["traj"][i]
+        B = traj.shape[0]
+        H, W = self.data.shape
+        image = self.images[batches["image"][i]]
+        goal = F.one_hot(self.goals[traj], H * W).to(image.dtype).view(B, H, W)
+        logits, belief = model(image, goal, self.b0[traj], batches["isstart"][i], batches["actions"][i],
+                               batches["obs"][i], belief)
+        ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), batches["labels"][i].reshape(-1),
+                             reduction="none")
+        return (ce * batches["weights"][i].reshape(-1)).sum(), belief
+
+    def _validate(self, model, feed: dict, n: int) -> float:
+        model.eval()
+        B, T = feed["actions"].shape[1:3]
+        belief = torch.zeros(B, *self.data.shape, device=self.device)  # its own buffer, fresh each time
+        total = torch.zeros((), dtype=torch.float64, device=self.device)
+        with torch.no_grad():
+            for i in range(n):
+                s, belief = self._forward(model, feed, i, belief)
+                total += s
+        return float(total) / (n * B * T)
+
+    # --- files ------------------------------------------------------------------------------------
+
+    def _write_log(self, rows: list[dict]) -> None:
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(LOG_COLUMNS)
+        for r in rows:
+            w.writerow([r["epoch"], f"{r['seconds']:.3f}", repr(r["train_loss"]), repr(r["valid_loss"]),
+                        repr(r["lr"]), r["decays"], r["best_epoch"], r["stage"]])
+        atomic_write_text(self.out / "log.csv", buf.getvalue())
+
+    def _remove_stale_temporaries(self) -> None:
+        """A kill -9 inside ``atomic_path`` leaves its hidden ``.NAME.*.tmp``; nothing else is partial."""
+        for d in (self.out, self.out / "snapshots", self.out / "resume"):
+            if d.is_dir():
+                for p in d.glob(".*.tmp"):
+                    p.unlink(missing_ok=True)
+
+    # --- the run ----------------------------------------------------------------------------------
+
+    def run(self) -> TrainResult:
+        cfg = self.cfg
+        if self.runtime.threads:
+            torch.set_num_threads(self.runtime.threads)
+        if self.device.type == "cuda":
+            torch.backends.cudnn.benchmark = False
+            torch.backends.cudnn.deterministic = True
+        state_path = self.out / "resume" / "state.pt"
+        state = ckpt.load_torch(state_path) if state_path.is_file() else None
+        if state is not None and (state.get("format") != STATE_FORMAT or state.get("identity") != identity(self.record)):
+            raise TransnetError(f"{state_path}: resume state of a different run or format; use a fresh --out-dir")
+        self.out.mkdir(parents=True, exist_ok=True)
+        self._remove_stale_temporaries()
+        if state is None:
+            atomic_write_json(self.out / "config.json", self.record)
+        if state is not None and state["finished"]:
+            s = state["result"]
+            _say(f"{self.out}: training already complete ({s['epochs']} epochs, best epoch {s['best_epoch']})")
+            return TrainResult(self.out, s["epochs"], s["best_epoch"], s["best_valid_loss"], s["reason"], s["epochs"])
+
+        self.images = torch.from_numpy(self.data.images.astype(np.float32)).to(self.device)
+        self.goals = torch.from_numpy(self.data.traj_goal).to(self.device)
+        self.b0 = torch.from_numpy(self.data.traj_b0).to(self.device)
+
+        init_seed = derive_seed(cfg.seed, _INIT_KEY)
+        torch.manual_seed(init_seed)  # also seeds any draw a model makes from the global generators
+        np.random.seed(init_seed % 2**32)
+        model = self.model_factory(dict(self.model_config), init_seed).to(self.device)
+        if state is None:
+            stage, epoch, seconds, rows = 0, 0, 0.0, []
+            best_state, best_seconds = ckpt.cpu_state_dict(model), 0.0
+        else:
+            stage, epoch, seconds, rows = state["stage"], state["epoch"], state["seconds"], list(state["rows"])
+            best_state, best_seconds = state["best_state"], state["best_seconds"]
+            model.load_state_dict(state["model"])
+            _say(f"{self.out}: resuming after epoch {epoch}")
+        resumed_from = epoch
+        opt, schedule, streams, belief = self._stage_objects(model, stage)
+        if state is not None:
+            opt.load_state_dict(state["optimizer"])
+            schedule = PlateauSchedule.from_state_dict(state["schedule"])
+            streams.load_state_dict(state["streams"])
+            belief = state["belief"].to(self.device)
+            ckpt.set_rng_state(state["rng"])
+        feed = self.stages[stage]
+        valid = self._to_device(feed.valid)
+        n_valid = len(feed.valid)
+
+        bar = tqdm(total=cfg.max_epochs, initial=epoch, desc=f"train {cfg.model}", unit="epoch", file=sys.stderr,
+                   disable=not self.runtime.progress, dynamic_ncols=True)
+        reason, result = "max_epochs", None
+        B, T = cfg.batch_size, cfg.bptt_steps
+        try:
+            while epoch < cfg.max_epochs:
+                t0 = time.perf_counter()
+                n = streams.batches_per_epoch
+                batches = self._to_device(gather_blocks(self.data, streams.take(n), cfg.bptt_steps, feed.lim_traj_len))
+                lr_used, decays_used = schedule.lr, schedule.n_decays
+                model.train()
+                total = torch.zeros((), dtype=torch.float64, device=self.device)
+                for i in range(n):
+                    s, belief = self._forward(model, batches, i, belief)
+                    loss = s / (B * T)  # padded entries count in the denominator [QN]
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    clip_grad_global_norm_(model.parameters(), cfg.clip_norm)
+                    opt.step()
+                    belief = belief.detach()  # carried across blocks without gradient
+                    total += loss.detach()
+                train_loss = float(total) / n
+                valid_loss = self._validate(model, valid, n_valid)
+                if not math.isfinite(train_loss) or not math.isfinite(valid_loss):
+                    raise TransnetError(f"epoch {epoch + 1}: loss is not finite (train {train_loss}, "
+                                        f"valid {valid_loss}); training diverged")
+                seconds += time.perf_counter() - t0
+                epoch += 1
+
+                patience = schedule.patience
+                decision = schedule.update(valid_loss)
+                best_epoch = epoch - schedule.epochs_seen + schedule.best_epoch  # schedule counts within the stage
+                if decision.improved:
+                    best_state, best_seconds = ckpt.cpu_state_dict(model), seconds
+                    ckpt.save_checkpoint(self.out / "best.pt", self.model_config, best_state, epoch, seconds, "best")
+                if epoch % cfg.snapshot_every == 0:
+                    ckpt.save_checkpoint(self.out / "snapshots" / ckpt.snapshot_name(epoch), self.model_config,
+                                         ckpt.cpu_state_dict(model), epoch, seconds, "snapshot")
+                rows.append({"epoch": epoch, "seconds": seconds, "train_loss": train_loss, "valid_loss": valid_loss,
+                             "lr": lr_used, "decays": decays_used, "best_epoch": best_epoch,
+                             "stage": stage})
+                self._write_log(rows)
+                bar.update(1)
+                bar.set_postfix(train=f"{train_loss:.4f}", valid=f"{valid_loss:.4f}", lr=f"{lr_used:.2e}",
+                                best=best_epoch, refresh=False)
+
+                if decision.decay:
+                    model.load_state_dict(best_state)  # restore best, keep the optimiser state [QN]
+                    opt.set_lr(decision.lr)
+                    _say(f"epoch {epoch}: no improvement for more than {patience} epochs; restored epoch "
+                         f"{rows[-1]['best_epoch']}, decay {schedule.n_decays}: lr {decision.lr:.3e}", bar)
+                finished = False
+                if decision.stop:
+                    model.load_state_dict(best_state)
+                    if stage + 1 < len(self.stages):
+                        _say(f"epoch {epoch}: stage {stage} (lim_traj_len {feed.lim_traj_len}) done; next stage "
+                             f"starts from epoch {best_epoch}'s weights", bar)
+                        stage += 1
+                        opt, schedule, streams, belief = self._stage_objects(model, stage)
+                        feed = self.stages[stage]
+                        valid, n_valid = self._to_device(feed.valid), len(feed.valid)
+                    else:
+                        reason, finished = "schedule", True
+                if epoch >= cfg.max_epochs:
+                    model.load_state_dict(best_state)
+                    finished = True
+                if finished:
+                    ckpt.save_checkpoint(self.out / "best.pt", self.model_config, best_state, best_epoch,
+                                         best_seconds, "best")
+                    result = {"epochs": epoch, "best_epoch": best_epoch, "reason": reason,
+                              "best_valid_loss": rows[best_epoch - 1]["valid_loss"]}
+                ckpt.save_torch(state_path, {
+                    "format": STATE_FORMAT, "identity": identity(self.record), "finished": finished,
+                    "result": result, "stage": stage, "epoch": epoch, "seconds": seconds, "rows": rows,
+                    "model": ckpt.cpu_state_dict(model), "best_state": best_state, "best_seconds": best_seconds,
+                    "optimizer": _cpu(opt.state_dict()), "schedule": schedule.state_dict(),
+                    "streams": streams.state_dict(), "belief": belief.detach().cpu(), "rng": ckpt.rng_state(),
+                })
+                if finished:
+                    break
+        finally:
+            bar.close()
+        if result is None:  # cannot happen: the last epoch always finishes the run
+            raise RuntimeError(f"{state_path}: run ended without a result")
+        _say(f"{self.out}: {epoch} epochs ({reason}); best epoch {result['best_epoch']}, "
+             f"valid loss {result['best_valid_loss']:.5f}; {seconds:.1f} s")
+        return TrainResult(self.out, epoch, result["best_epoch"], result["best_valid_loss"], reason, resumed_from)
+
+    def _stage_objects(self, model, stage: int):
+        cfg = self.cfg
+        opt = TF1RMSProp(model.parameters(), lr=cfg.lr, decay=cfg.rms_decay, momentum=cfg.rms_momentum,
+                         epsilon=cfg.rms_epsilon)
+        schedule = PlateauSchedule(lr0=cfg.lr, decay=cfg.lr_decay, patience_first=cfg.patience_first,
+                                   patience_rest=cfg.patience_rest, max_decays=cfg.max_decays)
+        feed = self.stages[stage]
+        streams = TrainStreams(feed.train_trajs, feed.train_blocks, cfg.batch_size, cfg.seed, stage)
+        belief = torch.zeros(cfg.batch_size, *self.data.shape, device=self.device)
+        return opt, schedule, streams, belief
+
+
+def _cpu(obj):
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, dict):
+        return {k: _cpu(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_cpu(v) for v in obj]
+    return obj
+
+
+def _say(msg: str, bar: tqdm | None = None) -> None:
+    (bar.write if bar is not None else tqdm.write)(msg, file=sys.stderr)
+
+
+def train(cfg: TrainConfig, out_dir: str | Path, runtime: RuntimeConfig = RuntimeConfig(),
+          model_factory: ModelFactory | None = None) -> TrainResult:
+    return Trainer(cfg, out_dir, runtime, model_factory).run()
