@@ -1,0 +1,229 @@
+"""``PlannerFilterNet``: QMDP-Net's planner and belief filter (SPEC §4.1), shared by QMDP-Net and TransNet.
+
+    plan:        R = f_R(map, goal); Q_K = K steps of value iteration with the planner kernels; Z = f_Z(map)
+    belief_step: b' = f_T^F(b)[a];  b <- b' * sum_j Z_j f_O(o)_j, normalised (+1e-8)
+    policy:      logits = f_pi(sum_s Q_K(s, .) b(s))
+
+The transition kernels (and hence which network this is) live in ``transition.TransitionModel``;
+nothing here depends on the number of classes.
+
+Speed notes (exact in every case):
+* f_R and f_Z run as one im2col gather + GEMMs rather than ``conv2d`` (PyTorch's CPU conv is slow at
+  these sizes: a 2->150 3x3 conv on 100x10x10 costs ~14 ms forward+backward, the GEMM ~4 ms).
+* f_Z's two convolutions have no nonlinearity between them, so they are applied as the single 3x3
+  convolution W1 @ W0 (bias W1 @ b0 + b1): the same function of the same parameters, 9x17 instead of
+  9x150 + 150x17 multiply-adds per cell.
+* value iteration is ``value_iteration.value_iteration`` (gathered per-cell kernels, custom backward).
+
+Shapes (batch first): image, goal, belief (B, H, W); action (B,) long; obs bits (B, 4) [E, S, W, N];
+Q (B, A, H, W); Z (B, O, H, W), O = ``num_obs_channels``; logits (B, A).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import torch
+from torch import nn
+
+from transnet.errors import TransnetError
+from transnet.models.config import ModelConfig
+from transnet.models.transition import TransitionModel, neighbourhoods, predict
+from transnet.models.value_iteration import value_iteration
+
+
+@dataclass
+class PlanContext:
+    """What ``plan`` computes once per (image, goal) and the per-step calls reuse. Batch-first tensors,
+    except ``filter_kernels`` (shared by the whole batch)."""
+
+    q: torch.Tensor  # (B, A, H, W) Q_K of value iteration
+    z: torch.Tensor  # (B, O, H, W) observation model f_Z, normalised over O
+    classes: torch.Tensor  # (B, H, W) long state class of every cell (all 0 for QMDP-Net)
+    filter_kernels: torch.Tensor  # (C, A, 9) belief-filter kernels (softmax over the 9 taps)
+
+    _BATCHED = ("q", "z", "classes")
+
+    @property
+    def batch_size(self) -> int:
+        return self.q.shape[0]
+
+    def class_onehot(self) -> torch.Tensor:
+        """(B, C, H, W) one-hot of ``classes`` (the paper's 1_c(s))."""
+        onehot = nn.functional.one_hot(self.classes, self.filter_kernels.shape[0])
+        return onehot.permute(0, 3, 1, 2).to(self.q.dtype)
+
+    def index(self, idx) -> "PlanContext":
+        """The sub-batch ``idx`` (long indices or a (B,) bool mask) as a new context."""
+        return PlanContext(*(getattr(self, f.name)[idx] if f.name in self._BATCHED else getattr(self, f.name)
+                             for f in fields(self)))
+
+    def update(self, where, other: "PlanContext") -> "PlanContext":
+        """Replace rows ``where`` (long indices, or a (B,) bool mask) by the rows of ``other`` (one per
+        selected row, in order). In place (the tensors are replaced, not written into); returns self."""
+        if isinstance(where, torch.Tensor) and where.dtype == torch.bool:
+            where = where.nonzero().view(-1)
+        where = torch.as_tensor(where, dtype=torch.long, device=self.q.device).view(-1)
+        if other.batch_size != where.numel():
+            raise ValueError(f"PlanContext.update: {where.numel()} rows selected, other has {other.batch_size}")
+        for name in self._BATCHED:
+            setattr(self, name, getattr(self, name).index_copy(0, where, getattr(other, name)))
+        return self
+
+
+def _trunc_normal_(t: torch.Tensor, std: float, generator: torch.Generator | None) -> None:
+    # SPEC §4.3: truncated normal, mean 0, redrawn beyond 2 std (same distribution as TF's truncated_normal)
+    nn.init.trunc_normal_(t, mean=0.0, std=std, a=-2 * std, b=2 * std, generator=generator)
+
+
+def _init_layer(layer: nn.Module, generator: torch.Generator | None) -> None:
+    fan_in = layer.weight[0].numel()  # in_channels * k * k for a conv, in_features for a linear layer
+    _trunc_normal_(layer.weight.data, 1 / math.sqrt(fan_in), generator)
+    nn.init.zeros_(layer.bias)
+
+
+class RewardModel(nn.Module):
+    """f_R: 3x3 conv (in -> hidden) + ReLU, 1x1 conv (hidden -> A). cols (B*P, in*9) -> R (B, A, H, W)."""
+
+    def __init__(self, in_channels: int, hidden: int, num_actions: int):
+        super().__init__()
+        self.conv0 = nn.Conv2d(in_channels, hidden, 3, padding=1)
+        self.conv1 = nn.Conv2d(hidden, num_actions, 1)
+
+    def forward(self, cols: torch.Tensor, batch: int, height: int, width: int) -> torch.Tensor:
+        hidden = torch.addmm(self.conv0.bias, cols, self.conv0.weight.view(self.conv0.out_channels, -1).t()).relu()
+        r = torch.addmm(self.conv1.bias, hidden, self.conv1.weight.view(self.conv1.out_channels, -1).t())
+        return r.view(batch, height * width, -1).transpose(1, 2).reshape(batch, -1, height, width)
+
+
+class ObservationModel(nn.Module):
+    """f_Z: 3x3 conv (in -> hidden), linear; 1x1 conv (hidden -> O), sigmoid; normalised over O (+1e-8).
+    cols (B*P, in*9) -> Z (B, O, H, W)."""
+
+    def __init__(self, in_channels: int, hidden: int, num_obs: int):
+        super().__init__()
+        self.conv0 = nn.Conv2d(in_channels, hidden, 3, padding=1)
+        self.conv1 = nn.Conv2d(hidden, num_obs, 1)
+
+    def forward(self, cols: torch.Tensor, batch: int, height: int, width: int) -> torch.Tensor:
+        w1 = self.conv1.weight.view(self.conv1.out_channels, -1)  # (O, hidden)
+        weight = w1 @ self.conv0.weight.view(self.conv0.out_channels, -1)  # composed (O, in*9), see module doc
+        bias = torch.addmv(self.conv1.bias, w1, self.conv0.bias)
+        z = torch.sigmoid(torch.addmm(bias, cols, weight.t()))  # (B*P, O)
+        z = z / (z.sum(dim=1, keepdim=True) + 1e-8)
+        return z.view(batch, height * width, -1).transpose(1, 2).reshape(batch, -1, height, width)
+
+
+class ObservationWeights(nn.Module):
+    """f_O: FC 4 -> O with tanh, FC O -> O with softmax. bits (B, 4) -> (B, O)."""
+
+    def __init__(self, num_bits: int, num_obs: int):
+        super().__init__()
+        self.fc0 = nn.Linear(num_bits, num_obs)
+        self.fc1 = nn.Linear(num_obs, num_obs)
+
+    def forward(self, bits: torch.Tensor) -> torch.Tensor:
+        return torch.softmax(self.fc1(torch.tanh(self.fc0(bits))), dim=-1)
+
+
+class PlannerFilterNet(nn.Module):
+    """QMDP-Net (``cfg.kind == "qmdpnet"``) or TransNet (``"transnet"``); see the module docstring."""
+
+    def __init__(self, cfg: ModelConfig, generator: torch.Generator | None = None):
+        super().__init__()
+        self.cfg = cfg
+        channels = cfg.image_channels
+        self.f_r = RewardModel(channels + 1, cfg.hidden, cfg.num_actions)  # input [image, goal]
+        self.transition = TransitionModel(cfg.num_actions, cfg.num_classes, cfg.max_feature)
+        self.f_z = ObservationModel(channels, cfg.hidden, cfg.num_obs_channels)
+        self.f_o = ObservationWeights(4, cfg.num_obs_channels)
+        self.f_pi = nn.Linear(cfg.num_actions, cfg.num_actions)
+        self.reset_parameters(generator)
+
+    def reset_parameters(self, generator: torch.Generator | None = None) -> None:
+        """SPEC §4.3 initialisation (deterministic given ``generator``)."""
+        for layer in (self.f_r.conv0, self.f_r.conv1, self.f_z.conv0, self.f_z.conv1,
+                      self.f_o.fc0, self.f_o.fc1, self.f_pi):
+            _init_layer(layer, generator)
+        self.transition.reset_parameters(generator)
+
+    # -- planning --------------------------------------------------------------------------------
+
+    def _image_channels(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, H, W) -> (B, channels, H, W) network input (SPEC Q13: raw value, or one-hot of 0..M)."""
+        if self.cfg.image_encoding == "raw":
+            return image.unsqueeze(1)
+        m = self.cfg.max_feature
+        values = image.round().long()
+        if image.numel() and (int(values.min()) < 0 or int(values.max()) > m):
+            raise TransnetError(f"image values must be integers in [0, {m}] for the one-hot image encoding")
+        return nn.functional.one_hot(values, m + 1).permute(0, 3, 1, 2).to(image.dtype)
+
+    def plan(self, image: torch.Tensor, goal: torch.Tensor, k: int | None = None) -> PlanContext:
+        """image, goal (B, H, W) -> PlanContext. k: value-iteration steps (None: cfg, else 3*max(H, W))."""
+        if image.dim() != 3 or goal.shape != image.shape:
+            raise TransnetError(f"plan: expected image and goal of the same shape (B, H, W), got "
+                                f"{tuple(image.shape)} and {tuple(goal.shape)}")
+        dtype = self.f_pi.weight.dtype
+        image, goal = image.to(dtype), goal.to(dtype)
+        batch, height, width = image.shape
+        k = self.cfg.k_for(height, width) if k is None else int(k)
+        x = torch.cat([self._image_channels(image), goal.unsqueeze(1)], dim=1)  # (B, ch+1, H, W)
+        # im2col shared by f_R and f_Z: row (b, p), column (channel, tap)
+        cols = neighbourhoods(x).permute(0, 3, 1, 2).reshape(batch * height * width, -1)
+        reward = self.f_r(cols, batch, height, width)
+        z = self.f_z(cols[:, :9 * self.cfg.image_channels], batch, height, width)
+        classes = self.transition.classes(image)
+        q = value_iteration(reward, self.transition.planner_table(), classes, k)
+        return PlanContext(q=q.contiguous(), z=z, classes=classes,
+                           filter_kernels=self.transition.filter_table().contiguous())
+
+    # -- filtering and acting ---------------------------------------------------------------------
+
+    def belief_step(self, ctx: PlanContext, belief: torch.Tensor, action: torch.Tensor,
+                    obs_bits: torch.Tensor) -> torch.Tensor:
+        """belief (B, H, W), action (B,) long, obs_bits (B, 4) -> updated belief (B, H, W)."""
+        batch, height, width = belief.shape
+        predicted = predict(ctx.filter_kernels, ctx.classes, belief, action.long(), exact=self.cfg.exact_belief)
+        w_obs = self.f_o(obs_bits.to(belief.dtype))  # (B, O)
+        z_obs = torch.bmm(w_obs.unsqueeze(1), ctx.z.view(batch, w_obs.shape[1], -1)).view(batch, height, width)
+        b = predicted * z_obs
+        return b / (b.sum(dim=(1, 2), keepdim=True) + 1e-8)
+
+    def policy(self, ctx: PlanContext, belief: torch.Tensor) -> torch.Tensor:
+        """belief (B, H, W) -> action logits (B, A) (no softmax)."""
+        batch = belief.shape[0]
+        q = torch.bmm(ctx.q.view(batch, self.cfg.num_actions, -1), belief.reshape(batch, -1, 1)).squeeze(-1)
+        return self.f_pi(q)
+
+    def forward(self, image: torch.Tensor, goal: torch.Tensor, b0: torch.Tensor, isstart: torch.Tensor,
+                actions: torch.Tensor, obs: torch.Tensor, belief: torch.Tensor,
+                k: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """One BPTT block of T steps.
+
+        image, goal, b0, belief (B, H, W); isstart (B,) (1/True: start from b0, else from the carried
+        ``belief``, detached); actions (B, T) long a_t; obs (B, T, 4) bits of o_t.
+        -> logits (B, T, A) (step t predicts a_{t+1}), belief after the last step (B, H, W), detached.
+        """
+        ctx = self.plan(image, goal, k)
+        dtype = ctx.q.dtype
+        start = isstart.to(torch.bool).view(-1, 1, 1)
+        b = torch.where(start, b0.to(dtype), belief.detach().to(dtype))
+        logits = []
+        for t in range(actions.shape[1]):
+            b = self.belief_step(ctx, b, actions[:, t], obs[:, t])
+            logits.append(self.policy(ctx, b))
+        return torch.stack(logits, dim=1), b.detach()
+
+
+def build_model(cfg: ModelConfig, seed: int | None = None) -> PlannerFilterNet:
+    """A freshly initialised network; ``seed`` makes the initial weights reproducible."""
+    generator = None
+    if seed is not None:
+        generator = torch.Generator().manual_seed(int(seed))
+    return PlannerFilterNet(cfg, generator)
+
+
+def count_parameters(net: nn.Module) -> int:
+    return sum(p.numel() for p in net.parameters() if p.requires_grad)
