@@ -1,0 +1,89 @@
+"""``python -m transnet generate``: an expert training set (--split train) or an evaluation scenario set (--split eval).
+
+Example::
+
+    python -m transnet generate --domain grid10_s --split train --envs 2000 --per-env 5 --seed 1 --out data/grid10_s.npz
+    python -m transnet generate --domain map_s --split eval --envs 1 --per-env 25 --seed 7 \\
+        --map maps/intel.npz --out data/intel_s_eval.npz
+
+Every argument is checked before any work starts; a bad one gives ``error: <one line>`` and no file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from transnet.errors import TransnetError
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--domain", required=True, help="domain name (transnet/domains/registry.py)")
+    parser.add_argument("--split", required=True, choices=("train", "eval"))
+    parser.add_argument("--envs", type=int, required=True, help="number of environments (maps)")
+    parser.add_argument("--per-env", type=int, required=True, help="trajectories / scenarios per environment")
+    parser.add_argument("--seed", type=int, required=True)
+    parser.add_argument("--out", required=True, help="output .npz")
+    parser.add_argument("--map", default=None, help="map file (npz, key 'grid') for map_d / map_s")
+    parser.add_argument("--workers", type=int, default=1, help="processes for --split train (same result for any N)")
+    parser.add_argument("--exact-expert", action="store_true", help="QN's exact expert instead of LCI's (train)")
+    parser.add_argument("--p-move", type=float, default=None, help="override the domain's p_move")
+    parser.add_argument("--p-obs", type=float, default=None, help="override the domain's p_obs")
+    parser.add_argument("--limit", type=int, default=None, help="override the step limit (default 4 (H + W))")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _check_output(path: Path) -> None:
+    if path.suffix != ".npz":
+        raise TransnetError(f"{path}: output must be a .npz file")
+    parent = path.parent if str(path.parent) else Path(".")
+    probe = parent
+    while not probe.exists():  # the directory will be created; check the nearest existing ancestor
+        probe = probe.parent
+    if not probe.is_dir() or not os.access(probe, os.W_OK):
+        raise TransnetError(f"{path}: output directory is not writable")
+    if path.is_dir():
+        raise TransnetError(f"{path}: is a directory")
+
+
+def run(args: argparse.Namespace) -> int:
+    from transnet.domains.registry import get_domain
+
+    spec = get_domain(args.domain, p_move=args.p_move, p_obs=args.p_obs, limit=args.limit)
+    if args.limit is not None and args.limit < 1:
+        raise TransnetError(f"--limit must be >= 1, got {args.limit}")
+    if args.envs < 1 or args.per_env < 1:
+        raise TransnetError(f"--envs and --per-env must be >= 1, got {args.envs} and {args.per_env}")
+    if args.workers < 1:
+        raise TransnetError(f"--workers must be >= 1, got {args.workers}")
+    out = Path(args.out)
+    _check_output(out)
+    map_grid = None
+    if args.map is not None:
+        from transnet.domains.image import load_grid
+
+        map_grid = load_grid(args.map)
+    elif spec.generator == "map":
+        raise TransnetError(f"domain {spec.name!r} needs --map GRID.npz")
+
+    from transnet.data import build, format
+
+    if args.split == "train":
+        ds = build.build_dataset(
+            spec,
+            args.envs,
+            args.per_env,
+            args.seed,
+            map_grid=map_grid,
+            workers=args.workers,
+            exact_expert=args.exact_expert,
+            progress=not args.no_progress,
+        )
+        format.write_dataset(out, ds)
+        print(f"{out}: {ds.num_trajectories} trajectories on {ds.num_envs} environments")
+    else:
+        sc = build.build_scenarios(spec, args.envs, args.per_env, args.seed, map_grid=map_grid)
+        format.write_scenarios(out, sc)
+        print(f"{out}: {sc.num_scenarios} scenarios on {len(sc.maps)} environments")
+    return 0
