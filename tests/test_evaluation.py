@@ -296,3 +296,246 @@ def test_dynamic_maze_sets_swap_gates_for_the_agent():
     gate_a = sc.gates[sc.scen_env[0], 0]
     assert first[0].reshape(-1)[gate_a] == 2
     assert any(not np.array_equal(first, later) for later in agent.images[1:])
+
+
+def test_cli_expert_row_on_a_corridor(tmp_path):
+    """The expert end to end: in a deterministic corridor it walks straight to the goal."""
+    W = 9
+    sc = scenario_set(corridor(W)[None], [0, 0], [1 * W + 1, 1 * W + 7], [1 * W + 6, 1 * W + 2], limit=20)
+    write_scenarios(tmp_path / "c.npz", sc)
+    for exact in (False, True):
+        ep, su = tmp_path / f"ep{exact}.csv", tmp_path / f"su{exact}.csv"
+        args = ["--scenarios", tmp_path / "c.npz", "--agent", "expert", "--out-episodes", ep, "--out-summary", su]
+        assert run_cli(args + (["--exact-expert"] if exact else [])) == 0
+        rows = read_csv(ep)
+        assert [(r["success"], r["steps"], r["collisions"]) for r in rows] == [("1", "6", "0"), ("1", "6", "0")]
+        s = read_csv(su)[0]
+        assert (s["agent"], s["sr"], s["tl"], s["cr"], s["checkpoint"]) == ("expert", "100", "6", "0", "")
+
+
+# ---------------------------------------------------------------- networks in the loop
+
+
+def random_grid_set(n, H=10, W=10, limit=40, seed=0, p_move=0.8, p_obs=0.9):
+    rng = np.random.default_rng(seed)
+    maps = (rng.random((n, H, W)) < 0.2).astype(np.uint8)
+    maps[:, [0, -1]] = 1
+    maps[:, :, [0, -1]] = 1
+    starts, goals, b0 = [], [], np.zeros((n, H * W), np.float32)
+    for i in range(n):
+        free = np.flatnonzero(maps[i].reshape(-1) == 0)
+        s, g = rng.choice(free, 2, replace=False)
+        cells = np.union1d(rng.choice(free, rng.integers(1, len(free) // 2), replace=False), [s])
+        b0[i, cells] = 1.0 / len(cells)
+        starts.append(s)
+        goals.append(g)
+    return scenario_set(maps, np.arange(n), starts, goals, limit, p_move, p_obs, b0=b0.reshape(n, H, W),
+                        seeds=rng.integers(0, 2**40, n), domain="grid10_s")
+
+
+# planner taps of the 3x3 kernels that read V at the target of each move [E, S, W, N, Stay] (tap n = (n//3, n%3))
+PLANNER_TAP = [5, 7, 3, 1, 4]
+
+
+def navigator(cfg, seed):
+    """A real network whose planner is set by hand to head for the goal (R: +10 goal, -20 obstacle, -1 step;
+    near-deterministic move kernels; f_pi = identity); the belief filter keeps its random initialisation.
+    A random-init network plays one constant action, which would not exercise much of the loop."""
+    import torch
+
+    from transnet.models import build_model
+
+    net = build_model(cfg, seed=seed)
+    with torch.no_grad():
+        r0, r1 = net.f_r.conv0, net.f_r.conv1
+        r0.weight.zero_()
+        r0.bias.zero_()
+        r0.weight[0, 1, 1, 1] = 1.0  # hidden 0 = goal
+        r0.weight[1, 0, 1, 1] = 1.0  # hidden 1 = obstacle
+        r1.weight.zero_()
+        r1.weight[:, 0] = 10.0
+        r1.weight[:, 1] = -20.0
+        r1.bias.fill_(-1.0)
+        net.f_pi.weight.copy_(torch.eye(5))
+        net.f_pi.bias.zero_()
+        logits = net.transition.planner_logits.view(9, 5, cfg.num_classes)
+        logits.zero_()
+        for a, tap in enumerate(PLANNER_TAP):
+            logits[tap, a] = 8.0
+    return net
+
+
+def subset(sc, rows):
+    return ScenarioSet(meta=sc.meta, maps=sc.maps, scen_env=sc.scen_env[rows], scen_start=sc.scen_start[rows],
+                       scen_goal=sc.scen_goal[rows], scen_b0=sc.scen_b0[rows], scen_seed=sc.scen_seed[rows],
+                       gates=sc.gates, scen_swaps=None if sc.scen_swaps is None else sc.scen_swaps[rows])
+
+
+def recorded(agent, sc):
+    from transnet.domains.sim import rollout
+
+    sim, _ = build_sim(sc)
+    return rollout(agent, sim, record=True)
+
+
+def assert_same_episodes(full, one, i):
+    L = full.steps[i]
+    assert (one.success[0], one.steps[0], one.collisions[0]) == (full.success[i], L, full.collisions[i])
+    assert np.array_equal(one.actions[0, :L], full.actions[i, :L]), f"episode {i}: actions differ"
+
+
+@pytest.mark.parametrize("kind", ["qmdpnet", "transnet"])
+def test_network_batched_equals_one_at_a_time(kind):
+    import torch
+
+    from transnet.evaluation.agents import NetworkAgent
+    from transnet.models import ModelConfig
+
+    torch.set_num_threads(1)
+    sc = random_grid_set(24, seed=3)
+    agent = NetworkAgent(navigator(ModelConfig(kind=kind), seed=1), k=30)
+    full = recorded(agent, sc)
+    assert 0 < full.success.sum() < 24 and len(set(full.steps.tolist())) > 4  # compaction is exercised
+    assert len(np.unique(full.actions[:, 1:])) == 5  # every action is played
+    for i in range(sc.num_scenarios):
+        assert_same_episodes(full, recorded(agent, subset(sc, [i])), i)
+
+
+def test_network_replans_only_changed_episodes_on_swaps():
+    import torch
+
+    from transnet.domains.dynmaze import build_scenarios
+    from transnet.domains.registry import get_domain
+    from transnet.evaluation.agents import NetworkAgent
+    from transnet.models import ModelConfig
+
+    torch.set_num_threads(1)
+    sc = build_scenarios(get_domain("dynmaze_v2"), envs=4, per_env=2, seed=2)
+    net = navigator(ModelConfig(kind="transnet", max_feature=2), seed=4)
+    agent = NetworkAgent(net, k=27)
+    full = recorded(agent, sc)
+    assert full.success.any() and (full.gate_open != 0).any()
+    for i in range(sc.num_scenarios):
+        assert_same_episodes(full, recorded(agent, subset(sc, [i])), i)
+    # replanning happened and used the new image: a context recomputed from scratch matches the updated one
+    sim, _ = build_sim(sc)
+    agent.reset(sim)
+    changed = np.zeros(sim.num, bool)
+    changed[[1, 4]] = True
+    sim.gate_open[changed] ^= 1
+    sim.images[changed] = sim.gates.images[changed, 1]
+    before = agent.ctx.q.clone()
+    agent.images_changed(sim, changed)
+    fresh = NetworkAgent(net, k=27)
+    fresh.reset(sim)
+    assert torch.equal(agent.ctx.q[~torch.from_numpy(changed)], before[~torch.from_numpy(changed)])
+    assert not torch.equal(agent.ctx.q[1], before[1])
+    torch.testing.assert_close(agent.ctx.q, fresh.ctx.q, rtol=0, atol=1e-5)
+    assert torch.equal(agent.ctx.classes, fresh.ctx.classes)
+
+
+def test_network_agent_drops_finished_episodes_without_changing_the_others():
+    """Compaction (finished episodes leave the device tensors) must not change the live episodes' actions."""
+    import torch
+
+    from transnet.evaluation.agents import NetworkAgent
+    from transnet.models import ModelConfig
+
+    torch.set_num_threads(1)
+    sc = random_grid_set(10, seed=5)
+    net = navigator(ModelConfig(kind="transnet"), seed=2)
+    sim, _ = build_sim(sc)
+    a, b = NetworkAgent(net, k=30), NetworkAgent(net, k=30)
+    a.reset(sim)
+    b.reset(sim)
+    rng = np.random.default_rng(0)
+    active = np.ones(10, bool)
+    action = np.full(10, STAY)
+    for t in range(12):
+        obs = rng.integers(0, 2, (10, 4)).astype(np.uint8)
+        if t in (3, 6, 9):
+            active[rng.choice(np.flatnonzero(active), 2, replace=False)] = False
+        got = a.act(action, obs, active)
+        ref = b.act(action, obs, np.ones(10, bool))  # never compacts
+        assert np.array_equal(got[active], ref[active]), t
+        action = ref
+    assert len(a.rows) == active.sum() < 10 and len(b.rows) == 10
+    # a changed image after compaction: one live and one finished episode get a new wall
+    live, gone = np.flatnonzero(active)[0], np.flatnonzero(~active)[0]
+    changed = np.zeros(10, bool)
+    changed[[live, gone]] = True
+    sim.images[changed, 4, 2:8] = 1
+    a.images_changed(sim, changed)
+    b.images_changed(sim, changed)
+    obs = rng.integers(0, 2, (10, 4)).astype(np.uint8)
+    assert np.array_equal(a.act(action, obs, active)[active], b.act(action, obs, np.ones(10, bool))[active])
+    assert torch.equal(a.ctx.q, b.ctx.q[torch.from_numpy(a.rows)])
+
+
+# ---------------------------------------------------------------- conformance with the QMDP-Net authors
+
+
+def qn_test_scenarios() -> ScenarioSet:
+    """Their 500-trajectory grid10 test set as scenarios: recorded start state, their b0, limit 80, K 30."""
+    if not (QN_REF / "grid10_det_test.hdf5").is_file():
+        pytest.skip(f"QMDP-Net reference data not found at {QN_REF} (needs ../shared)")
+    h5py = pytest.importorskip("h5py")
+    with h5py.File(QN_REF / "grid10_det_test.hdf5", "r") as f:
+        samples, steps, envs, bs = f["samples"][:], f["steps"][:], f["envs"][:], f["bs"][:]
+    n = len(samples)
+    return ScenarioSet(
+        meta=dict(domain="grid10_d", H=10, W=10, p_move=1.0, p_obs=1.0, limit=80, K=30),
+        maps=envs.astype(np.uint8), scen_env=samples[:, 0].astype(np.int32),
+        scen_start=steps[samples[:, 2], 0].astype(np.int32),  # s_0 of the recorded trajectory
+        scen_goal=samples[:, 1].astype(np.int32), scen_b0=bs.reshape(n, 10, 10).astype(np.float32),
+        scen_seed=np.arange(n, dtype=np.uint64),  # deterministic domain: the noise is never used
+    )
+
+
+@pytest.mark.shared
+def test_authors_weights_reproduce_their_results(tmp_path):
+    """Their released weights on their test set, their protocol (README of qmdpnet_reference), through the CLI:
+    SR 99.4 / TL 7.3 / CR 0 on all 500; 0.990 / 7.1 on the first 100."""
+    sc = qn_test_scenarios()
+    write_scenarios(tmp_path / "qn.npz", sc)
+    ep, su = tmp_path / "ep.csv", tmp_path / "su.csv"
+    assert run_cli(["--scenarios", tmp_path / "qn.npz", "--agent", "authors", "--checkpoint",
+                    QN_REF / "grid10_det_weights.npz", "--device", "cpu", "--threads", 1,
+                    "--out-episodes", ep, "--out-summary", su]) == 0
+    s = read_csv(su)[0]
+    assert s["n"] == "500" and s["agent"] == "authors" and s["domain"] == "grid10_d"
+    assert round(float(s["sr"]), 1) == 99.4 and round(float(s["tl"]), 1) == 7.3 and float(s["cr"]) == 0.0
+    rows = read_csv(ep)
+    success = np.array([r["success"] == "1" for r in rows])
+    steps = np.array([int(r["steps"]) for r in rows])
+    assert success.sum() == 497 and success[:100].mean() == 0.99 and round(steps[:100][success[:100]].mean(), 1) == 7.1
+    assert steps.min() >= 2  # the recorded first Stay is executed and the goal is never the start
+
+
+def test_cli_network_checkpoint_matches_the_python_api(tmp_path, stochastic_set):
+    import torch
+
+    from transnet.evaluation.agents import NetworkAgent
+    from transnet.models import ModelConfig
+
+    cfg = ModelConfig(kind="transnet")
+    net = navigator(cfg, seed=3)
+    ckpt = {"model_config": cfg.to_dict(), "state_dict": net.state_dict(), "epoch": 50, "train_seconds": 12.5,
+            "kind": "snapshot"}
+    torch.save(ckpt, tmp_path / "n.pt")
+    ep, su = tmp_path / "ep.csv", tmp_path / "su.csv"
+    assert run_cli(["--scenarios", stochastic_set, "--agent", "network", "--checkpoint", tmp_path / "n.pt",
+                    "--device", "cpu", "--threads", 1, "--k", 12, "--out-episodes", ep, "--out-summary", su]) == 0
+    s = read_csv(su)[0]
+    assert (s["epoch"], s["train_seconds"], s["checkpoint"]) == ("50", "12.5", str(tmp_path / "n.pt"))
+    ref = evaluate(NetworkAgent(net, k=12), read_scenarios(stochastic_set))
+    rows = read_csv(ep)
+    assert [int(r["steps"]) for r in rows] == ref.steps.tolist()
+    assert [int(r["collisions"]) for r in rows] == ref.collisions.tolist()
+    # weights that do not fit the config: one line naming the file
+    ckpt["model_config"] = ModelConfig(kind="qmdpnet").to_dict()
+    torch.save(ckpt, tmp_path / "bad.pt")
+    with pytest.raises(TransnetError, match="bad.pt"):
+        from transnet.evaluation.agents import load_checkpoint
+
+        load_checkpoint(tmp_path / "bad.pt")

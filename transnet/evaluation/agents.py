@@ -174,8 +174,6 @@ def make_expert(sc, exact_expert: bool = False):
         from transnet.expert_dynamic import DynamicExpert
 
         return DynamicExpert()
-    try:
-        from transnet.expert import QMDPExpert
-    except ImportError as exc:
-        raise TransnetError(f"--agent expert needs transnet.expert ({exc})") from None
-    return QMDPExpert(exact_expert=exact_expert)
+    from transnet.expert import ExpertConfig, QMDPExpert
+
+    return QMDPExpert(ExpertConfig(exact_expert=exact_expert))
