@@ -42,8 +42,6 @@ def make_dataset(path: Path, n_envs: int = 10, per_env: int = 4, H: int = 6, W: 
     maps = (rng.random((n_envs, H, W)) < 0.2).astype(np.uint8)
     maps[:, 0, :] = maps[:, -1, :] = maps[:, :, 0] = maps[:, :, -1] = 1
     images = maps.copy()
-    if v2:
-        images[:, 2, 2] = 2
     n = n_envs * per_env
     lens = rng.integers(2, max_len + 1, size=n)
     offsets = np.concatenate([[0], np.cumsum(lens)[:-1]])
@@ -52,13 +50,18 @@ def make_dataset(path: Path, n_envs: int = 10, per_env: int = 4, H: int = 6, W: 
     actions[offsets] = 4
     b0 = rng.random((n, H, W)).astype(np.float32) * (1 - maps.repeat(per_env, axis=0))
     b0 /= b0.sum(axis=(1, 2), keepdims=True)
+    step_image = np.repeat(np.arange(n_envs), per_env).repeat(lens)
+    if v2:  # two images per environment (gate A or B open = 2), switching at random steps
+        images = np.concatenate([maps, maps])[np.arange(2 * n_envs).reshape(2, -1).T.reshape(-1)]
+        images[0::2, 2, 2] = images[1::2, 3, 3] = 2
+        step_image = 2 * step_image + rng.integers(0, 2, S)
     meta = {"domain": domain, "H": H, "W": W, "p_move": 1.0, "p_obs": 1.0, "limit": 40, "seed": seed}
     write_dataset(path, TrajectoryDataset(
         meta=meta, maps=maps, images=images,
         traj_env=np.repeat(np.arange(n_envs), per_env), traj_start=rng.integers(0, H * W, n),
         traj_goal=rng.integers(0, H * W, n), traj_b0=b0, traj_offset=offsets, traj_len=lens,
         traj_success=np.ones(n, bool), traj_collisions=np.zeros(n), step_state=rng.integers(0, H * W, S),
-        step_action=actions, step_obs=rng.integers(0, 16, S), step_image=np.repeat(np.arange(n_envs), per_env).repeat(lens),
+        step_action=actions, step_obs=rng.integers(0, 16, S), step_image=step_image,
     ))
     if drop_meta:
         arrays = dict(np.load(path))
@@ -195,8 +198,9 @@ def test_streams_assign_in_stream_order_and_persist(dataset):
     assert not np.array_equal(TrainStreams(trajs, n_blocks, 2, seed=2).take(9).traj, plan.traj)
 
 
-def test_gather_blocks_pairs_padding_and_images(dataset):
-    data = load_dataset(dataset)
+def test_gather_blocks_pairs_padding_and_images(tmp_path):
+    data = load_dataset(make_dataset(tmp_path / "v2.npz", domain="dynmaze_v2", v2=True))
+    assert len(data.images) == 20 and len(np.unique(data.step_image)) == 20
     t = 5
     L = int(data.traj_len[t])
     n_blocks = block_counts(np.array([L - 1]), 4)
@@ -235,7 +239,7 @@ def run_dir_files(d: Path) -> list[str]:
     return sorted(str(p.relative_to(d)) for p in d.rglob("*") if p.is_file())
 
 
-def test_uniform_logits_give_log5_times_valid_fraction(dataset, tmp_path):
+def test_losses_average_over_entries_with_padding(dataset, tmp_path):
     def zero_policy(cfg, seed):  # f_pi = 0: uniform logits whatever the belief
         net = build_model(ModelConfig.from_dict(cfg), seed=seed)
         nn.init.zeros_(net.f_pi.weight)
@@ -246,8 +250,16 @@ def test_uniform_logits_give_log5_times_valid_fraction(dataset, tmp_path):
     tr = trainer_mod.Trainer(cfg, tmp_path / "run", RT, model_factory=zero_policy)
     res = tr.run()
     v = tr.stages[0].valid
-    expected = math.log(5) * v.weights.sum() / v.weights.size  # padded entries count in the mean
+    active_blocks = (v.weights.sum(axis=2) > 0).sum()  # idle streams at the end of the pass do not count
+    assert active_blocks < v.weights.shape[0] * v.weights.shape[1]
+    expected = math.log(5) * v.weights.sum() / (4 * active_blocks)  # padding inside a block counts
     assert res.best_valid_loss == pytest.approx(expected, rel=1e-6)
+    feed = tr.stages[0]
+    streams = TrainStreams(feed.train_trajs, feed.train_blocks, cfg.batch_size, cfg.seed)
+    w = gather_blocks(tr.data, streams.take(streams.batches_per_epoch), 4, 100).weights
+    assert 0 < w.mean() < 1  # training: CE x weight averaged over all T x B entries of every batch
+    train_loss = float(read_log(tmp_path / "run")[0]["train_loss"])
+    assert train_loss == pytest.approx(math.log(5) * w.mean(), rel=1e-6)
 
 
 def test_interrupt_and_resume_equals_uninterrupted(dataset, tmp_path, monkeypatch):
@@ -360,7 +372,8 @@ def test_cli_run_reproducible_from_saved_config(dataset, tmp_path, capsys):
     assert err.count("\n") == 0 and "different configuration" in err and "seed" in err
 
 
-@pytest.mark.parametrize("case", ["missing", "not_npz", "no_key", "meta", "v2_on_binary", "neg_epochs", "few"])
+@pytest.mark.parametrize("case", ["missing", "not_npz", "no_key", "meta", "v2_on_binary", "v2_meta_binary",
+                                  "neg_epochs", "few"])
 def test_bad_input_one_line_error_and_no_output(case, tmp_path, capsys):
     data = tmp_path / "d.npz"
     extra = []
@@ -376,6 +389,8 @@ def test_bad_input_one_line_error_and_no_output(case, tmp_path, capsys):
     elif case == "v2_on_binary":
         make_dataset(data)
         extra = ["--max-feature", "2"]
+    elif case == "v2_meta_binary":
+        make_dataset(data, domain="dynmaze_v2")
     elif case == "neg_epochs":
         make_dataset(data)
         extra = ["--max-epochs", "-3"]
@@ -389,14 +404,17 @@ def test_bad_input_one_line_error_and_no_output(case, tmp_path, capsys):
     assert code == 2 and err.startswith("error: ") and "\n" not in err
     assert not out.exists()
     expected = {"missing": "not found", "not_npz": "not a readable", "no_key": "step_obs", "meta": "'H'",
-                "v2_on_binary": "81-class", "neg_epochs": "max_epochs", "few": "fewer than one batch"}[case]
+                "v2_on_binary": "81-class", "v2_meta_binary": "binary", "neg_epochs": "max_epochs", "few": "fewer than one batch"}[case]
     assert expected in err
 
 
 def test_v2_images_select_81_classes(tmp_path):
     data = make_dataset(tmp_path / "v2.npz", domain="dynmaze_v2", v2=True)
-    tr = trainer_mod.Trainer(small_cfg(data, model="transnet"), tmp_path / "run", RT)
+    tr = trainer_mod.Trainer(small_cfg(data, model="transnet", max_epochs=2), tmp_path / "run", RT)
     assert tr.model_config["max_feature"] == 2
+    tr.run()
+    best = load_checkpoint(tmp_path / "run" / "best.pt")
+    assert best["model_config"]["max_feature"] == 2 and build_model(ModelConfig.from_dict(best["model_config"]))
     with pytest.raises(Exception, match="max_feature"):
         trainer_mod.Trainer(small_cfg(data, model="transnet", max_feature=1), tmp_path / "run", RT)
 
@@ -410,7 +428,7 @@ def test_kill_9_and_rerun_gives_the_same_run(dataset, tmp_path):
     def cmd(out: Path) -> list[str]:
         return [sys.executable, "-m", "transnet", "train", *args, "--out-dir", str(out)]
 
-    subprocess.run(cmd(tmp_path / "full"), check=True, env=env, capture_output=True)
+    assert cli_main(["train", *args, "--out-dir", str(tmp_path / "full")]) == 0  # reference, in-process
     killed = tmp_path / "killed"
     proc = subprocess.Popen(cmd(killed), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 60

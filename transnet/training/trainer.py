@@ -97,6 +97,7 @@ class StageFeed:
     train_trajs: np.ndarray  # (Nt,) dataset indices with >= 1 training pair
     train_blocks: np.ndarray  # (Nt,)
     valid: BlockBatches  # the fixed validation pass
+    valid_entries: int  # T x (stream-blocks holding a trajectory): the validation loss's denominator
 
 
 @dataclass
@@ -146,8 +147,10 @@ class Trainer:
         if int(tb.sum()) < cfg.batch_size:
             raise TransnetError(f"{data.path}: the training split has {int(tb.sum())} blocks of {cfg.bptt_steps} "
                                 f"steps, fewer than one batch of {cfg.batch_size} streams")
-        valid = gather_blocks(data, validation_plan(vt, vb, cfg.batch_size), cfg.bptt_steps, lim)
-        return StageFeed(lim_traj_len=lim, train_trajs=tt, train_blocks=tb, valid=valid)
+        plan = validation_plan(vt, vb, cfg.batch_size)
+        valid = gather_blocks(data, plan, cfg.bptt_steps, lim)
+        return StageFeed(lim_traj_len=lim, train_trajs=tt, train_blocks=tb, valid=valid,
+                         valid_entries=int(plan.active.sum()) * cfg.bptt_steps)
 
     # --- tensors ----------------------------------------------------------------------------------
 
@@ -171,16 +174,19 @@ class Trainer:
                              reduction="none")
         return (ce * batches["weights"][i].reshape(-1)).sum(), belief
 
-    def _validate(self, model, feed: dict, n: int) -> float:
+    def _validate(self, model, feed: dict, n: int, entries: int) -> float:
+        """Mean weighted CE over the validation pass. Like the training loss, padding inside a
+        trajectory's last block counts in the denominator; idle streams at the end of the pass
+        (no trajectory left) do not, so the two losses are on the same scale."""
         model.eval()
-        B, T = feed["actions"].shape[1:3]
+        B = feed["actions"].shape[1]
         belief = torch.zeros(B, *self.data.shape, device=self.device)  # its own buffer, fresh each time
         total = torch.zeros((), dtype=torch.float64, device=self.device)
         with torch.no_grad():
             for i in range(n):
                 s, belief = self._forward(model, feed, i, belief)
                 total += s
-        return float(total) / (n * B * T)
+        return float(total) / entries
 
     # --- files ------------------------------------------------------------------------------------
 
@@ -213,7 +219,10 @@ class Trainer:
         state = ckpt.load_torch(state_path) if state_path.is_file() else None
         if state is not None and (state.get("format") != STATE_FORMAT or state.get("identity") != identity(self.record)):
             raise TransnetError(f"{state_path}: resume state of a different run or format; use a fresh --out-dir")
-        self.out.mkdir(parents=True, exist_ok=True)
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise TransnetError(f"{self.out}: cannot create the run directory ({exc.strerror or exc})") from None
         self._remove_stale_temporaries()
         if state is None:
             atomic_write_json(self.out / "config.json", self.record)
@@ -272,7 +281,7 @@ class Trainer:
                     belief = belief.detach()  # carried across blocks without gradient
                     total += loss.detach()
                 train_loss = float(total) / n
-                valid_loss = self._validate(model, valid, n_valid)
+                valid_loss = self._validate(model, valid, n_valid, feed.valid_entries)
                 if not math.isfinite(train_loss) or not math.isfinite(valid_loss):
                     raise TransnetError(f"epoch {epoch + 1}: loss is not finite (train {train_loss}, "
                                         f"valid {valid_loss}); training diverged")
