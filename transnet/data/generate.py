@@ -12,7 +12,7 @@ Every argument is checked before any work starts; a bad one gives ``error: <one 
 from __future__ import annotations
 
 import argparse
-import os
+import tempfile
 from pathlib import Path
 
 from transnet.errors import TransnetError
@@ -35,16 +35,17 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _check_output(path: Path) -> None:
+    """Fail early (before minutes of generation) if ``path`` cannot be written; creates its directory."""
     if path.suffix != ".npz":
         raise TransnetError(f"{path}: output must be a .npz file")
-    parent = path.parent if str(path.parent) else Path(".")
-    probe = parent
-    while not probe.exists():  # the directory will be created; check the nearest existing ancestor
-        probe = probe.parent
-    if not probe.is_dir() or not os.access(probe, os.W_OK):
-        raise TransnetError(f"{path}: output directory is not writable")
     if path.is_dir():
         raise TransnetError(f"{path}: is a directory")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{path.name}.", suffix=".probe"):
+            pass
+    except OSError as exc:
+        raise TransnetError(f"{path}: output directory is not writable ({exc.strerror or exc})") from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -57,15 +58,17 @@ def run(args: argparse.Namespace) -> int:
         raise TransnetError(f"--envs and --per-env must be >= 1, got {args.envs} and {args.per_env}")
     if args.workers < 1:
         raise TransnetError(f"--workers must be >= 1, got {args.workers}")
-    out = Path(args.out)
-    _check_output(out)
     map_grid = None
-    if args.map is not None:
+    if spec.generator != "map" and args.map is not None:
+        raise TransnetError(f"domain {spec.name!r} draws its own maps; --map is only for map_d / map_s")
+    if spec.generator == "map":
+        if args.map is None:
+            raise TransnetError(f"domain {spec.name!r} needs --map GRID.npz")
         from transnet.domains.image import load_grid
 
         map_grid = load_grid(args.map)
-    elif spec.generator == "map":
-        raise TransnetError(f"domain {spec.name!r} needs --map GRID.npz")
+    out = Path(args.out)
+    _check_output(out)
 
     from transnet.data import build, format
 
