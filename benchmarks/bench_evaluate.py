@@ -80,17 +80,30 @@ def sync(device):
         torch.cuda.synchronize()
 
 
-def bench(kind: str, sc: ScenarioSet, device, label: str, one_at_a_time: int = 0) -> None:
-    agent = NetworkAgent(net_for(kind, device), k=int(sc.meta["K"]), device=device)
+class TimedAgent(NetworkAgent):
+    """Records the time of ``reset`` (= planning: K steps of value iteration for the whole batch)."""
+
+    def reset(self, sim) -> None:
+        t0 = time.perf_counter()
+        super().reset(sim)
+        sync(self.device)
+        self.plan_seconds = time.perf_counter() - t0
+
+
+def bench(kind: str, sc: ScenarioSet, device, label: str, one_at_a_time: int = 0, compare: bool = True) -> None:
+    agent = TimedAgent(net_for(kind, device), k=int(sc.meta["K"]), device=device)
     evaluate(agent, subset(sc, slice(0, 2)))  # warm-up (allocator, kernels)
     sync(device)
     res, secs = timed(lambda: evaluate(agent, sc))
     sync(device)
     n = sc.num_scenarios
     per = secs / n
+    steps = int(res.steps.max())
+    versus = (f"  vs authors {AUTHORS_S_PER_SCENARIO[0] / per:5.0f}x-{AUTHORS_S_PER_SCENARIO[1] / per:.0f}x faster"
+              if compare else "")
     print(f"{label:<28s} {kind:<9s} batched     n={n:4d}  {secs:8.3f} s  {per * 1e3:9.3f} ms/scenario  "
-          f"mean steps {res.steps.mean():5.1f}  SR {100 * res.success.mean():5.1f} %  "
-          f"speed-up vs authors {AUTHORS_S_PER_SCENARIO[0] / per:7.0f}x-{AUTHORS_S_PER_SCENARIO[1] / per:.0f}x")
+          f"(plan {agent.plan_seconds:6.3f} s, {(secs - agent.plan_seconds) / steps * 1e3:7.2f} ms/step of the batch)"
+          f"  mean steps {res.steps.mean():5.1f}  SR {100 * res.success.mean():5.1f} %{versus}")
     if one_at_a_time:
         m = min(one_at_a_time, n)
         _, secs1 = timed(lambda: [evaluate(agent, subset(sc, slice(i, i + 1))) for i in range(m)])
@@ -125,7 +138,7 @@ def main() -> None:
         H, W = (104, 193) if grid is None else grid.shape
         hosp = synthetic_set(args.hospital_n, H, W, limit=300, K=3 * max(H, W), seed=1, grid=grid)
         for kind in ("qmdpnet", "transnet"):
-            bench(kind, hosp, device, label)
+            bench(kind, hosp, device, label, compare=False)
 
 
 if __name__ == "__main__":

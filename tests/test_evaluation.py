@@ -476,20 +476,16 @@ def test_network_agent_drops_finished_episodes_without_changing_the_others():
 
 
 def qn_test_scenarios() -> ScenarioSet:
-    """Their 500-trajectory grid10 test set as scenarios: recorded start state, their b0, limit 80, K 30."""
+    """Their 500-trajectory grid10 test set as scenarios (the HDF5 reader implements their protocol: recorded
+    start state, their b0, file order); limit 80 and K 30 from their params."""
     if not (QN_REF / "grid10_det_test.hdf5").is_file():
         pytest.skip(f"QMDP-Net reference data not found at {QN_REF} (needs ../shared)")
-    h5py = pytest.importorskip("h5py")
-    with h5py.File(QN_REF / "grid10_det_test.hdf5", "r") as f:
-        samples, steps, envs, bs = f["samples"][:], f["steps"][:], f["envs"][:], f["bs"][:]
-    n = len(samples)
-    return ScenarioSet(
-        meta=dict(domain="grid10_d", H=10, W=10, p_move=1.0, p_obs=1.0, limit=80, K=30),
-        maps=envs.astype(np.uint8), scen_env=samples[:, 0].astype(np.int32),
-        scen_start=steps[samples[:, 2], 0].astype(np.int32),  # s_0 of the recorded trajectory
-        scen_goal=samples[:, 1].astype(np.int32), scen_b0=bs.reshape(n, 10, 10).astype(np.float32),
-        scen_seed=np.arange(n, dtype=np.uint64),  # deterministic domain: the noise is never used
-    )
+    pytest.importorskip("h5py")
+    from transnet.data.qmdpnet_hdf5 import read_qmdpnet_scenarios
+
+    sc = read_qmdpnet_scenarios(QN_REF / "grid10_det_test.hdf5", QN_REF / "params.json")
+    assert (sc.num_scenarios, sc.meta["limit"], k_iterations(sc), sc.meta["p_move"]) == (500, 80, 30, 1.0)
+    return sc
 
 
 @pytest.mark.shared

@@ -133,6 +133,7 @@ def run(args) -> int:
     if not args.no_progress:
         import sys
 
-        print(f"{label}: n={summary.n} SR {summary.sr.value:.1f} % TL {summary.tl.value:.1f} "
-              f"CR {summary.cr.value:.1f} % ({seconds:.1f} s)", file=sys.stderr)
+        tl = "-" if math.isnan(summary.tl.value) else f"{summary.tl.value:.1f}"
+        print(f"{label}: n={summary.n} SR {summary.sr.value:.1f} % TL {tl} CR {summary.cr.value:.1f} % "
+              f"({seconds:.1f} s)", file=sys.stderr)
     return 0
