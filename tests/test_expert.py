@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -48,10 +49,19 @@ def reference_gauss_seidel(model, H, W, sweeps, gamma, floor):
                 if not model.valid[n, s]:
                     continue
                 best = -np.inf
+                ev = [V[n, model.succ[n, s, k]] for k in range(K)]
                 for a in range(model.prob.shape[1]):
-                    acc = model.prob[n, a, 0] * V[n, model.succ[n, s, 0]]
-                    for k in range(1, K):
-                        acc = acc + model.prob[n, a, k] * V[n, model.succ[n, s, k]]
+                    if model.slip_p is not None:  # slip structure: (p - q) ev_a + q sum_k ev_k
+                        p = float(model.slip_p[n])
+                        q = (1.0 - p) / 4.0
+                        total = ev[0]
+                        for k in range(1, K):
+                            total = total + ev[k]
+                        acc = ev[a] * (p - q) + q * total
+                    else:
+                        acc = model.prob[n, a, 0] * ev[0]
+                        for k in range(1, K):
+                            acc = acc + model.prob[n, a, k] * ev[k]
                     best = max(best, model.reward[n, s, a] + gamma * acc)
                 V[n, s] = max(best, 0.0) if floor else best
     return V
@@ -59,9 +69,12 @@ def reference_gauss_seidel(model, H, W, sweeps, gamma, floor):
 
 @pytest.mark.parametrize("p_move", [1.0, 0.8])
 @pytest.mark.parametrize("floor", [True, False])
-def test_antidiagonal_gauss_seidel_equals_the_reference_loop(p_move, floor):
+@pytest.mark.parametrize("generic", [False, True])
+def test_antidiagonal_gauss_seidel_equals_the_reference_loop(p_move, floor, generic):
     grids, goals = some_maps()
-    model = grid_model(grids, goals, np.full(len(grids), p_move))
+    model = grid_model(grids, goals, np.array([p_move, 0.7, p_move, 0.9]))
+    if generic:  # the generic successor sum (as the V2 expert uses) instead of the slip shortcut
+        model = replace(model, slip_p=None)
     H, W = grids.shape[1:]
     groups = antidiagonal_groups(H, W, model.valid.any(axis=0))
     fast = gauss_seidel_vi(model, groups, sweeps=6, gamma=0.99, floor=floor)
@@ -70,6 +83,14 @@ def test_antidiagonal_gauss_seidel_equals_the_reference_loop(p_move, floor):
     # the order matters: row-by-row groups (not a valid schedule) or Jacobi give other values
     rows = [np.arange(r * W, (r + 1) * W) for r in range(H)]
     assert not np.array_equal(gauss_seidel_vi(model, rows, 6, 0.99, floor), ref)
+
+
+def test_slip_shortcut_agrees_with_the_generic_sum():
+    grids, goals = some_maps(seed=3)
+    model = grid_model(grids, goals, np.array([0.8, 1.0, 0.5, 0.8]))
+    V = np.random.default_rng(0).random((4, grids[0].size))
+    np.testing.assert_allclose(backup(model, V, None, 0.99), backup(replace(model, slip_p=None), V, None, 0.99),
+                               rtol=1e-13, atol=1e-13)
 
 
 def test_antidiagonals_cover_every_cell_once_in_order():

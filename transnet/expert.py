@@ -60,6 +60,17 @@ class SuccessorModel:
     prob: np.ndarray  # (N, A, K) float64
     reward: np.ndarray  # (N, S, A) float64
     valid: np.ndarray  # (N, S) bool
+    # (N,) p_move when K = A and prob[a, k] = p if k == a else (1 - p) / 4 (the slip model): the backup then
+    # uses sum_k prob[a, k] ev_k = (p - q) ev_a + q sum_k ev_k, a third of the work. None: generic sum.
+    slip_p: np.ndarray | None = None
+
+    def slip_coefficients(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """((N, 1, 1) p - q, (N, 1) q) for the fast backup, or None."""
+        if self.slip_p is None:
+            return None
+        p = np.asarray(self.slip_p, dtype=np.float64)
+        q = (1.0 - p) / 4.0
+        return (p - q)[:, None, None], q[:, None]
 
 
 # ---------------------------------------------------------------- 2-D grid model
@@ -117,7 +128,7 @@ def grid_model(grids: np.ndarray, goals: np.ndarray, p_move: np.ndarray, exact_e
     else:
         reward = lci_reward(grids, goals, blocked)
         valid = free
-    return SuccessorModel(succ=succ, prob=prob, reward=reward, valid=valid)
+    return SuccessorModel(succ=succ, prob=prob, reward=reward, valid=valid, slip_p=np.broadcast_to(p_move, (N,)).copy())
 
 
 def antidiagonal_groups(H: int, W: int, mask: np.ndarray | None = None) -> list[np.ndarray]:
@@ -137,20 +148,29 @@ def antidiagonal_groups(H: int, W: int, mask: np.ndarray | None = None) -> list[
 def backup(model: SuccessorModel, V: np.ndarray, idx: np.ndarray | None, gamma: float) -> np.ndarray:
     """Q (N, m, A) = reward[:, idx] + gamma · Σ_k prob[a, k] V(succ[:, idx, k]) for the states ``idx`` (None: all).
 
-    The sum runs over k in order with separate multiply and add, so a scalar loop doing the same reproduces it
-    bit for bit (used by the tests).
+    Sums run over k in order with separate multiply and add (generic models), or as (p - q) ev_a + q Σ_k ev_k
+    in order (slip models), so a scalar loop doing the same reproduces them bit for bit (see the tests).
     """
     succ = model.succ if idx is None else model.succ[:, idx]
     reward = model.reward if idx is None else model.reward[:, idx]
-    return _backup(succ, reward, model.prob, V, gamma)
-
-
-def _backup(succ, reward, prob, V, gamma):
     N, m, K = succ.shape
     ev = np.take_along_axis(V, succ.reshape(N, m * K), axis=1).reshape(N, m, K)
-    acc = prob[:, None, :, 0] * ev[:, :, None, 0]
-    for k in range(1, K):
-        acc = acc + prob[:, None, :, k] * ev[:, :, None, k]
+    return _combine(ev, reward, model.prob, model.slip_coefficients(), gamma)
+
+
+def _combine(ev, reward, prob, slip, gamma):
+    """reward + gamma · Σ_k prob[a, k] ev[..., k]; ev (N, m, K), reward (N, m, A)."""
+    K = ev.shape[-1]
+    if slip is not None:
+        pq, q = slip
+        total = ev[..., 0]
+        for k in range(1, K):
+            total = total + ev[..., k]
+        acc = ev * pq + (q * total)[..., None]
+    else:
+        acc = prob[:, None, :, 0] * ev[:, :, None, 0]
+        for k in range(1, K):
+            acc = acc + prob[:, None, :, k] * ev[:, :, None, k]
     return reward + gamma * acc
 
 
@@ -165,13 +185,17 @@ def gauss_seidel_vi(
     """
     N, S, _ = model.succ.shape
     V = np.zeros((N, S), dtype=np.float64)
-    pre = [(g, model.succ[:, g], model.reward[:, g], model.valid[:, g]) for g in groups]
+    flat_v = V.reshape(-1)
+    row0 = (np.arange(N, dtype=np.int64) * S)[:, None, None]
+    slip = model.slip_coefficients()
+    # per group: flat indices into V of the successors (N, m, K), flat indices of the group's own cells (N, m)
+    pre = [(model.succ[:, g] + row0, g[None, :] + row0[..., 0], model.reward[:, g], model.valid[:, g]) for g in groups]
     for _ in range(sweeps):
-        for g, succ, reward, valid in pre:
-            v = _backup(succ, reward, model.prob, V, gamma).max(axis=-1)
+        for succ, cells, reward, valid in pre:
+            v = _combine(flat_v[succ], reward, model.prob, slip, gamma).max(axis=-1)
             if floor:
                 v = np.maximum(v, 0.0)
-            V[:, g] = np.where(valid, v, 0.0)
+            flat_v[cells] = np.where(valid, v, 0.0)
     return V
 
 
