@@ -182,6 +182,37 @@ def test_v2_dataset_images_change_only_at_block_boundaries(tmp_path):
     assert np.all((ds.images == 2).reshape(len(ds.images), -1).sum(axis=1) == 1)
 
 
+def test_v2_dataset_alternates_partitions_and_differs_from_eval_sets():
+    ds = dynmaze.build_dataset(V2, envs=4, per_env=4, seed=3, progress=False)
+    for e in range(4):
+        env, first = dynmaze.make_env(3, "train", e, 0, 9, 9)
+        assert np.array_equal(ds.maps[e], env.base)
+        sides = env.partition.ravel()[ds.traj_start[ds.traj_env == e]]
+        goals = env.partition.ravel()[ds.traj_goal[ds.traj_env == e]]
+        assert np.array_equal(sides, (first + np.arange(4)) % 2) and np.all(goals == 1 - sides)
+    sc = dynmaze.build_scenarios(V2, envs=4, per_env=4, seed=3)
+    assert not np.array_equal(sc.maps, ds.maps)  # the split is part of every random key
+
+
+def test_v2_dataset_redraws_a_map_whose_first_attempts_all_fail(monkeypatch):
+    import transnet.expert_dynamic as ed
+
+    doomed = dynmaze.make_env(5, "train", 1, 0, 9, 9)[0].gates
+
+    class Sabotaged(ed.DynamicExpert):
+        """Stays forever in the episodes of environment slot 1, map version 0."""
+
+        def act(self, prev_action, prev_obs, active):
+            a = super().act(prev_action, prev_obs, active)
+            return np.where((self.sim.gates.cells == doomed).all(axis=1), STAY, a)
+
+    monkeypatch.setattr(ed, "DynamicExpert", Sabotaged)
+    ds = dynmaze.build_dataset(V2, envs=3, per_env=3, seed=5, progress=False)
+    assert ds.meta["map_redraws"] == 1 and ds.num_trajectories == 9
+    assert np.array_equal(ds.maps[1], dynmaze.make_env(5, "train", 1, 1, 9, 9)[0].base)
+    assert np.array_equal(ds.maps[0], dynmaze.make_env(5, "train", 0, 0, 9, 9)[0].base)
+
+
 def test_v2_dataset_is_deterministic_across_workers(tmp_path):
     one = dynmaze.build_dataset(V2, envs=4, per_env=2, seed=9, progress=False)
     two = dynmaze.build_dataset(V2, envs=4, per_env=2, seed=9, progress=False, workers=2)
@@ -304,3 +335,12 @@ def test_v2_expert_needs_gates():
                           p_move=1.0, p_obs=1.0, limit=4, seeds=[0])
     with pytest.raises(TransnetError, match="gates"):
         DynamicExpert().reset(sim)
+
+
+def test_exact_variant_of_the_v2_expert_builds_data():
+    ds = dynmaze.build_dataset(V2, envs=2, per_env=2, seed=1, progress=False, exact_expert=True)
+    assert ds.meta["expert"] == "dynamic_qn_exact" and ds.num_trajectories == 4
+    sim = corridor_case(near_open=False)
+    expert = DynamicExpert(DynamicExpertConfig(exact_expert=True))
+    expert.reset(sim)
+    assert np.all(np.isfinite(expert.q)) and expert.q.max() > 10  # converged values reach QN's +20 goal reward

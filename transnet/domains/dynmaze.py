@@ -21,13 +21,14 @@ two ground-truth variants (index 0 = A open, 1 = B open) and the network images 
 * ``v2`` with marking ``open`` (default, the paper): the open gate has value 2, the closed gate is a wall;
 * ``v2`` with marking ``closed`` (LCI's ``get_map_params``): the closed gate has value 2, the open one 0.
 
-Random streams (``transnet.seeding``) are keyed by environment, trajectory slot and attempt only, never by
-the image variant: V1 and V2 sets built with the same seed share mazes, starts, goals, b0 and swap schedules.
+Random streams (``transnet.seeding``) are keyed by split, environment slot, map version, trajectory slot and
+attempt, never by the image variant: V1 and V2 scenario sets built with the same seed share mazes, starts,
+goals, b0, noise and swap schedules; a training set and a scenario set with the same seed share nothing.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import ndimage
@@ -41,8 +42,10 @@ IMAGE_VARIANTS = ("v1", "v2")
 V2_MARKINGS = ("open", "closed")
 GATE_MARK = 2  # image value of the marked gate in V2
 
-# first key of every random stream of this module (the rest: environment, slot, attempt)
+# Random streams: generator(seed, KEY, split, env slot, map version[, trajectory slot, attempt]); the split key
+# keeps a training set and an evaluation set drawn with the same seed apart (as in transnet.data.build).
 _KEY_ENV, _KEY_SIDE, _KEY_TRAJ, _KEY_EPISODE, _KEY_SWAPS = 7100, 7101, 7102, 7103, 7104
+SPLITS = {"train": 0, "eval": 1}
 MAX_ENV_DRAWS = 100  # maze redraws before giving up on a geometry that admits no gate B
 
 
@@ -123,8 +126,15 @@ def make_dynmaze(rng: np.random.Generator, H: int, W: int) -> DynMaze:
     raise TransnetError(f"dynamic maze: no gate B found in {MAX_ENV_DRAWS} mazes of {H} x {W}")
 
 
-def make_envs(seed: int, envs: int, H: int, W: int) -> list[DynMaze]:
-    return [make_dynmaze(generator(seed, _KEY_ENV, e), H, W) for e in range(envs)]
+def make_env(seed: int, split: str, e: int, version: int, H: int, W: int) -> tuple[DynMaze, int]:
+    """Environment slot ``e`` (map version ``version``) and the partition of its first trajectory's start."""
+    env = make_dynmaze(generator(seed, _KEY_ENV, SPLITS[split], e, version), H, W)
+    return env, int(generator(seed, _KEY_SIDE, SPLITS[split], e, version).integers(2))
+
+
+def make_envs(seed: int, envs: int, H: int, W: int, split: str = "eval") -> list[DynMaze]:
+    """The environments of a scenario set (``split="eval"``) drawn with ``seed``."""
+    return [make_env(seed, split, e, 0, H, W)[0] for e in range(envs)]
 
 
 def gate_variants(base: np.ndarray, gates: np.ndarray, variant: str | dict = "v1", marking: str = "open"):
@@ -155,12 +165,6 @@ def gate_variants(base: np.ndarray, gates: np.ndarray, variant: str | dict = "v1
     return grids.reshape(E, 2, H, W), images.reshape(E, 2, H, W)
 
 
-def start_sides(seed: int, envs: int, per_env: int) -> np.ndarray:
-    """(envs, per_env) int: partition of the start of each trajectory slot, alternating from a random first."""
-    first = np.array([generator(seed, _KEY_SIDE, e).integers(2) for e in range(envs)], dtype=np.int64)
-    return (first[:, None] + np.arange(per_env)[None, :]) % 2
-
-
 def sample_task(env: DynMaze, side: int, rng: np.random.Generator):
     """Start (a lattice cell of partition ``side``), goal (one of the other partition), b0 (H, W) float64.
 
@@ -168,8 +172,8 @@ def sample_task(env: DynMaze, side: int, rng: np.random.Generator):
     """
     from transnet.domains.sampling import sample_b0
 
-    start = int(env.lattice_cells(side)[rng.integers(len(env.lattice_cells(side)))])
-    goals = env.lattice_cells(1 - side)
+    starts, goals = env.lattice_cells(side), env.lattice_cells(1 - side)
+    start = int(starts[rng.integers(len(starts))])
     goal = int(goals[rng.integers(len(goals))])
     grid_a = env.base.copy()
     grid_a.flat[env.gates[0]] = 0
@@ -184,6 +188,14 @@ def swap_schedule(rng: np.random.Generator, limit: int, prob: float, every: int 
     return (t > 0) & (t % every == 0) & (u < prob)
 
 
+def draw_episode(env: DynMaze, side: int, keys: tuple, seed: int, limit: int, swap_prob: float, every: int = 1):
+    """Trajectory slot / attempt ``keys`` = (split, e, version, j, attempt) of ``env`` with its start in ``side``
+    -> (start, goal, b0 (H, W), episode seed, swap attempts (limit + 1,))."""
+    start, goal, b0 = sample_task(env, side, generator(seed, _KEY_TRAJ, *keys))
+    swaps = swap_schedule(generator(seed, _KEY_SWAPS, *keys), limit, swap_prob, every)
+    return start, goal, b0, derive_seed(seed, _KEY_EPISODE, *keys), swaps
+
+
 # ------------------------------------------------------------------------------------------------- scenarios
 
 
@@ -194,40 +206,41 @@ def _marking(spec, v2_marking: str | None) -> str:
     return marking
 
 
-def build_scenarios(spec, envs: int, per_env: int, seed: int, *, map_grid=None, v2_marking: str | None = None,
-                    progress: bool = False) -> ScenarioSet:
+def build_scenarios(spec, envs: int, per_env: int, seed: int, *, map_grid=None,
+                    v2_marking: str | None = None) -> ScenarioSet:
     """``envs`` x ``per_env`` evaluation scenarios with pre-sampled swap attempts (every t >= 1, spec.swap_prob).
 
     Scenario n = e * per_env + j. Returns a ScenarioSet with ``gates`` (E, 2) and ``scen_swaps`` (N, limit + 1).
     """
     if map_grid is not None:
         raise TransnetError(f"domain {spec.name}: dynamic mazes are generated, --map is not accepted")
+    if envs < 1 or per_env < 1:
+        raise TransnetError(f"--envs and --per-env must be >= 1, got {envs} and {per_env}")
     marking = _marking(spec, v2_marking)
     H, W = spec.H, spec.W
     limit = spec.resolved_limit(H, W)
-    envs_list = make_envs(seed, envs, H, W)
-    sides = start_sides(seed, envs, per_env)
-    rows = []
-    for e, env in enumerate(envs_list):
+    envs_list, rows = [], []
+    for e in range(envs):
+        env, first = make_env(seed, "eval", e, 0, H, W)
+        envs_list.append(env)
         for j in range(per_env):
-            start, goal, b0 = sample_task(env, int(sides[e, j]), generator(seed, _KEY_TRAJ, e, j, 0))
-            swaps = swap_schedule(generator(seed, _KEY_SWAPS, e, j, 0), limit, spec.swap_prob)
-            rows.append((e, start, goal, b0, derive_seed(seed, _KEY_EPISODE, e, j, 0), swaps))
-    e_, s_, g_, b_, seed_, sw_ = zip(*rows) if rows else ((),) * 6
+            keys = (SPLITS["eval"], e, 0, j, 0)
+            rows.append((e, *draw_episode(env, (first + j) % 2, keys, seed, limit, spec.swap_prob)))
+    e_, s_, g_, b_, seed_, sw_ = zip(*rows)
     meta = dict(
-        domain=spec.name, generator="dynmaze", H=H, W=W, p_move=spec.p_move, p_obs=spec.p_obs, limit=limit,
-        K=spec.k_iterations(H, W), seed=int(seed), envs=envs, per_env=per_env, swap_prob=spec.swap_prob,
-        image_variant=spec.image_variant, v2_marking=marking,
+        domain=spec.name, generator="dynmaze", H=H, W=W, p_move=float(spec.p_move), p_obs=float(spec.p_obs),
+        limit=int(limit), K=int(spec.k_iterations(H, W)), seed=int(seed), split="eval", envs=int(envs),
+        per_env=int(per_env), swap_prob=float(spec.swap_prob), image_variant=spec.image_variant, v2_marking=marking,
     )
     return ScenarioSet(
         meta=meta,
-        maps=np.stack([env.base for env in envs_list]).astype(np.uint8) if envs else np.zeros((0, H, W), np.uint8),
+        maps=np.stack([env.base for env in envs_list]).astype(np.uint8),
         scen_env=np.asarray(e_, dtype=np.int32),
         scen_start=np.asarray(s_, dtype=np.int32),
         scen_goal=np.asarray(g_, dtype=np.int32),
         scen_b0=np.asarray(b_, dtype=np.float32).reshape(-1, H, W),
         scen_seed=np.asarray(seed_, dtype=np.uint64),
-        gates=np.stack([env.gates for env in envs_list]).astype(np.int32) if envs else np.zeros((0, 2), np.int32),
+        gates=np.stack([env.gates for env in envs_list]).astype(np.int32),
         scen_swaps=np.asarray(sw_, dtype=bool).reshape(-1, limit + 1),
     )
 
@@ -250,18 +263,28 @@ def gates_for(scenarios: ScenarioSet, rows=None) -> Gates:
 # --------------------------------------------------------------------------------------------------- datasets
 
 TRAIN_SWAP_EVERY = 4  # the BPTT block: V2 training swaps only at t = 4, 8, ... (SPEC §1.5)
-MAX_ATTEMPTS = 11  # per trajectory slot; an environment with a slot failing this often is dropped (SPEC §3)
+ROLLOUT_BATCH = 2048  # episodes simulated together (the (cell, gate) model takes tens of kB per episode)
+FIRST_ATTEMPTS_ALL_FAIL = 11  # [LCI env_generator.py]: redraw the map if its first 11 attempts fail
+MAX_SLOT_ATTEMPTS = 20  # per trajectory slot: a safety cap SPEC does not give; then the map is redrawn too
+MAX_MAP_REDRAWS = 50
 
 
-def build_dataset(spec, envs: int, per_env: int, seed: int, *, map_grid=None, workers: int = 1,
-                  exact_expert: bool = False, progress: bool = True, v2_marking: str | None = None) -> TrajectoryDataset:
+def build_dataset(
+    spec, envs: int, per_env: int, seed: int, *, map_grid=None, workers: int = 1, exact_expert: bool = False,
+    progress: bool = True, v2_marking: str | None = None,
+) -> TrajectoryDataset:
     """Expert dataset of a dynamic-maze domain.
 
     V1 (SPEC §1.5, Q3 default): the static Maze 9x9 S dataset, i.e. ``transnet.data.build`` with the maze
-    generator (same seed, same bytes as ``maze9_s`` apart from meta). V2: the V2 expert with swaps only at
-    t = 4, 8, ... with probability 4 x spec.swap_prob (0.5), so the image is constant in each 4-step block;
-    images (2E, H, W) hold both gate states of every kept environment (index 2e + g) and ``step_image`` the
-    one valid with each o_t. Only successful trajectories are kept.
+    generator (same seed: the same arrays as ``maze9_s``; only meta differs).
+
+    V2: ``envs`` environment slots x ``per_env`` trajectory slots, trajectory slot j starting in partition
+    (first + j) mod 2. Every slot is attempted with the V2 expert until it succeeds (attempts batched across
+    slots and environments); swaps only at t = 4, 8, ... with probability 4 x spec.swap_prob (0.5), so the
+    image is constant in each 4-step block. As in ``transnet.data.build``, a map whose first 11 attempts (in
+    (round, slot) order) all fail, or with a slot failing ``MAX_SLOT_ATTEMPTS`` times, is replaced by a fresh
+    map (version v + 1). ``images`` (2E, H, W) hold both gate states of every environment (index 2e + g) and
+    ``step_image`` the one valid with each o_t. Only successful trajectories are kept.
     """
     if map_grid is not None:
         raise TransnetError(f"domain {spec.name}: dynamic mazes are generated, --map is not accepted")
@@ -270,125 +293,153 @@ def build_dataset(spec, envs: int, per_env: int, seed: int, *, map_grid=None, wo
 
         ds = build_static(replace(spec, generator="maze", image_variant="plain", swap_prob=0.0), envs, per_env, seed,
                           workers=workers, exact_expert=exact_expert, progress=progress)
-        ds.meta = {**ds.meta, "domain": spec.name, "training_data": "static maze (SPEC Q3)"}
+        ds.meta = {**ds.meta, "training_data": "static maze (SPEC Q3)"}
         return ds
     if spec.image_variant != "v2":
         raise TransnetError(f"domain {spec.name}: image variant {spec.image_variant!r}; expected 'v1' or 'v2'")
-    if exact_expert:
-        raise TransnetError(f"domain {spec.name}: --exact-expert is not defined for the V2 (cell, gate) expert")
+    if envs < 1 or per_env < 1:
+        raise TransnetError(f"--envs and --per-env must be >= 1, got {envs} and {per_env}")
+    if workers < 1:
+        raise TransnetError(f"--workers must be >= 1, got {workers}")
     marking = _marking(spec, v2_marking)
-    chunks = _env_chunks(envs, workers)
-    jobs = [(spec, int(lo), int(hi), per_env, seed, marking) for lo, hi in chunks]
-    if workers > 1 and len(jobs) > 1:
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(workers) as pool:
-            parts = list(pool.map(_v2_chunk, jobs))
-    else:
-        parts = [_v2_chunk(job, progress=progress) for job in jobs]
-    return _assemble(spec, parts, envs, per_env, seed, marking)
-
-
-def _env_chunks(envs: int, workers: int) -> list[tuple[int, int]]:
-    bounds = np.linspace(0, envs, max(1, min(workers, envs)) + 1).round().astype(int)
-    return [(lo, hi) for lo, hi in zip(bounds[:-1], bounds[1:]) if hi > lo] or [(0, 0)]
-
-
-def _v2_chunk(job, progress: bool = False) -> dict:
-    """Trajectories of environments lo..hi-1 (deterministic per environment, whatever the chunking)."""
     from tqdm import tqdm
 
+    bar = tqdm(total=envs * per_env, desc=f"generate {spec.name}", unit="traj", disable=not progress)
+    try:
+        if workers == 1:
+            blocks = [_v2_chunk((spec, range(envs), per_env, seed, marking, exact_expert), bar.update)]
+        else:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            size = max(1, -(-envs // (4 * workers)))
+            jobs = [(spec, range(lo, min(envs, lo + size)), per_env, seed, marking, exact_expert)
+                    for lo in range(0, envs, size)]
+            blocks = []
+            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+                for block in pool.map(_v2_chunk, jobs):
+                    blocks.append(block)
+                    bar.update(len(block) * per_env)
+    finally:
+        bar.close()
+    return _assemble(spec, [slot for block in blocks for slot in block], per_env, seed, marking, exact_expert)
+
+
+@dataclass
+class _EnvSlot:
+    """Training-set environment slot ``e`` during generation."""
+
+    e: int
+    version: int
+    env: DynMaze
+    first: int  # start partition of trajectory slot 0
+    grids: np.ndarray  # (2, H, W)
+    images: np.ndarray  # (2, H, W)
+    per_env: int
+    redraws: int = 0
+    attempts: np.ndarray = field(init=False)  # (per_env,) next attempt of each trajectory slot
+    kept: dict = field(init=False, default_factory=dict)  # trajectory slot -> trajectory dict
+    history: list = field(init=False, default_factory=list)  # outcomes in (round, slot) order (first-11 rule)
+    reported: bool = field(init=False, default=False)
+
+    def __post_init__(self):
+        self.attempts = np.zeros(self.per_env, dtype=np.int64)
+
+    @property
+    def pending(self) -> list[int]:
+        return [j for j in range(self.per_env) if j not in self.kept]
+
+    def failing(self) -> bool:
+        first = self.history[:FIRST_ATTEMPTS_ALL_FAIL]
+        return (len(first) == FIRST_ATTEMPTS_ALL_FAIL and not any(first)) or bool(
+            (self.attempts >= MAX_SLOT_ATTEMPTS).any())
+
+
+def _new_slot(spec, seed: int, e: int, version: int, per_env: int, marking: str, redraws: int = 0) -> _EnvSlot:
+    env, first = make_env(seed, "train", e, version, spec.H, spec.W)
+    grids, images = gate_variants(env.base[None], env.gates[None], "v2", marking)
+    return _EnvSlot(e, version, env, first, grids[0], images[0], per_env, redraws=redraws)
+
+
+def _v2_chunk(job, report=None) -> list[_EnvSlot]:
+    """Trajectories of the environment slots in ``job`` (deterministic per slot, whatever the chunking)."""
     from transnet.domains.sim import BatchSim, rollout
-    from transnet.expert_dynamic import DynamicExpert
+    from transnet.expert_dynamic import DynamicExpert, DynamicExpertConfig
 
-    spec, lo, hi, per_env, seed, marking = job
-    H, W = spec.H, spec.W
-    limit = spec.resolved_limit(H, W)
+    spec, slots, per_env, seed, marking, exact_expert = job
+    limit = spec.resolved_limit(spec.H, spec.W)
     swap_prob = min(1.0, TRAIN_SWAP_EVERY * spec.swap_prob)
-    env_ids = np.arange(lo, hi)
-    envs = [make_dynmaze(generator(seed, _KEY_ENV, e), H, W) for e in env_ids]
-    base = np.stack([env.base for env in envs]) if envs else np.zeros((0, H, W), np.uint8)
-    cells = np.stack([env.gates for env in envs]) if envs else np.zeros((0, 2), np.int64)
-    grids, images = gate_variants(base, cells, "v2", marking)
-    first = np.array([generator(seed, _KEY_SIDE, e).integers(2) for e in env_ids], dtype=np.int64)
-    kept: dict[tuple[int, int], dict] = {}
-    pending = [(i, j) for i in range(len(envs)) for j in range(per_env)]
-    bar = tqdm(total=len(pending), desc=f"dynmaze_v2 envs {lo}-{hi - 1}", unit="traj", disable=not progress)
-    for k in range(MAX_ATTEMPTS):  # round k: attempt k of every slot still without a success
-        if not pending:
+    cfg = DynamicExpertConfig(exact_expert=exact_expert)
+    envs = [_new_slot(spec, seed, e, 0, per_env, marking) for e in slots]
+    while True:
+        jobs = [(env, j, int(env.attempts[j])) for env in envs for j in env.pending]  # one round
+        if not jobs:
             break
-        tasks, seeds, swaps = [], [], []
-        for i, j in pending:
-            e = int(env_ids[i])
-            tasks.append(sample_task(envs[i], int((first[i] + j) % 2), generator(seed, _KEY_TRAJ, e, j, k)))
-            seeds.append(derive_seed(seed, _KEY_EPISODE, e, j, k))
-            swaps.append(swap_schedule(generator(seed, _KEY_SWAPS, e, j, k), limit, swap_prob, TRAIN_SWAP_EVERY))
-        idx = np.array([i for i, _ in pending])
-        gates = Gates(cells=cells[idx], grids=grids[idx], images=images[idx], attempts=np.stack(swaps))
-        sim = BatchSim.create(
-            grids=grids[idx, 0], starts=[t[0] for t in tasks], goals=[t[1] for t in tasks],
-            b0=np.stack([t[2] for t in tasks]), p_move=spec.p_move, p_obs=spec.p_obs, limit=limit, seeds=seeds,
-            images=images[idx, 0], gates=gates,
-        )
-        out = rollout(DynamicExpert(), sim, record=True)
-        failed = []
-        for n, (i, j) in enumerate(pending):
-            if not out.success[n]:
-                failed.append((i, j))
-                continue
-            L = int(out.steps[n])
-            kept[(i, j)] = dict(
-                start=tasks[n][0], goal=tasks[n][1], b0=tasks[n][2], collisions=int(out.collisions[n]),
-                state=out.states[n, :L].copy(), action=out.actions[n, :L].copy(), obs=out.obs[n, :L].copy(),
-                gate=out.gate_open[n, :L].astype(np.int64),
+        for b in range(0, len(jobs), ROLLOUT_BATCH):
+            batch = jobs[b:b + ROLLOUT_BATCH]
+            drawn = [draw_episode(env.env, (env.first + j) % 2, (SPLITS["train"], env.e, env.version, j, k), seed,
+                                  limit, swap_prob, TRAIN_SWAP_EVERY) for env, j, k in batch]
+            gates = Gates(cells=np.stack([env.env.gates for env, _, _ in batch]),
+                          grids=np.stack([env.grids for env, _, _ in batch]),
+                          images=np.stack([env.images for env, _, _ in batch]),
+                          attempts=np.stack([d[4] for d in drawn]))
+            sim = BatchSim.create(
+                grids=gates.grids[:, 0], starts=[d[0] for d in drawn], goals=[d[1] for d in drawn],
+                b0=np.stack([d[2] for d in drawn]), p_move=spec.p_move, p_obs=spec.p_obs, limit=limit,
+                seeds=np.array([d[3] for d in drawn], dtype=np.uint64), images=gates.images[:, 0], gates=gates,
             )
-            bar.update(1)
-        pending = failed
-    bar.close()
-    dropped = np.zeros(len(envs), dtype=bool)
-    dropped[[i for i, _ in pending]] = True  # a slot failed MAX_ATTEMPTS times
-    return dict(lo=lo, envs=envs, images=images, kept=kept, dropped=dropped, per_env=per_env)
+            out = rollout(DynamicExpert(cfg), sim, record=True)
+            for n, ((env, j, _), d) in enumerate(zip(batch, drawn)):
+                env.attempts[j] += 1
+                env.history.append(bool(out.success[n]))
+                if out.success[n]:
+                    L = int(out.steps[n])
+                    env.kept[j] = dict(
+                        start=d[0], goal=d[1], b0=d[2], collisions=int(out.collisions[n]),
+                        state=out.states[n, :L].copy(), action=out.actions[n, :L].copy(), obs=out.obs[n, :L].copy(),
+                        gate=out.gate_open[n, :L].astype(np.int64),
+                    )
+        for i, env in enumerate(envs):
+            if env.failing():
+                if env.redraws + 1 > MAX_MAP_REDRAWS:
+                    raise TransnetError(f"domain {spec.name!r}: the expert fails on every map drawn for environment "
+                                        f"{env.e}")
+                envs[i] = _new_slot(spec, seed, env.e, env.version + 1, per_env, marking, env.redraws + 1)
+            elif not env.pending and not env.reported:
+                env.reported = True
+                if report is not None:
+                    report(per_env)
+    return envs
 
 
-def _assemble(spec, parts: list[dict], envs: int, per_env: int, seed: int, marking: str) -> TrajectoryDataset:
+def _assemble(spec, slots: list[_EnvSlot], per_env: int, seed: int, marking: str, exact_expert: bool):
     H, W = spec.H, spec.W
-    maps, images, traj, dropped_ids = [], [], [], []
-    for part in parts:
-        for i, env in enumerate(part["envs"]):
-            if part["dropped"][i]:
-                dropped_ids.append(part["lo"] + i)
-                continue
-            e_new = len(maps)
-            maps.append(env.base)
-            images.extend([part["images"][i, 0], part["images"][i, 1]])
-            traj.extend((e_new, part["kept"][(i, j)]) for j in range(per_env))
+    traj = [(i, slot.kept[j]) for i, slot in enumerate(slots) for j in range(per_env)]
     lens = np.array([len(t["action"]) for _, t in traj], dtype=np.int64)
-    offsets = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64) if len(lens) else np.zeros(0, np.int64)
-
-    def cat(key, dtype):
-        return np.concatenate([t[key] for _, t in traj]).astype(dtype) if traj else np.zeros(0, dtype)
-
+    offsets = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
+    env_of = np.array([i for i, _ in traj], dtype=np.int32)
     meta = dict(
-        domain=spec.name, generator="dynmaze", H=H, W=W, p_move=spec.p_move, p_obs=spec.p_obs,
-        limit=spec.resolved_limit(H, W), seed=int(seed), envs_requested=envs, envs=len(maps), per_env=per_env,
-        envs_dropped=dropped_ids, image_variant="v2", v2_marking=marking, swap_every=TRAIN_SWAP_EVERY,
-        swap_prob=min(1.0, TRAIN_SWAP_EVERY * spec.swap_prob), expert="dynamic (cell, gate) QMDP",
-        max_attempts=MAX_ATTEMPTS, image_index="2 * env + gate state (0 = A open, 1 = B open)",
+        domain=spec.name, generator="dynmaze", H=H, W=W, p_move=float(spec.p_move), p_obs=float(spec.p_obs),
+        limit=int(spec.resolved_limit(H, W)), seed=int(seed), split="train", envs=len(slots), per_env=int(per_env),
+        expert="dynamic_qn_exact" if exact_expert else "dynamic_lci",
+        map_redraws=int(sum(slot.redraws for slot in slots)), image_variant="v2", v2_marking=marking,
+        swap_every=TRAIN_SWAP_EVERY, swap_prob=min(1.0, TRAIN_SWAP_EVERY * spec.swap_prob),
+        image_index="2 * env + gate state (0 = A open, 1 = B open)",
     )
     return TrajectoryDataset(
         meta=meta,
-        maps=np.stack(maps).astype(np.uint8) if maps else np.zeros((0, H, W), np.uint8),
-        images=np.stack(images).astype(np.uint8) if images else np.zeros((0, H, W), np.uint8),
-        traj_env=np.array([e for e, _ in traj], dtype=np.int32),
+        maps=np.stack([slot.env.base for slot in slots]).astype(np.uint8),
+        images=np.concatenate([slot.images for slot in slots]).astype(np.uint8),
+        traj_env=env_of,
         traj_start=np.array([t["start"] for _, t in traj], dtype=np.int32),
         traj_goal=np.array([t["goal"] for _, t in traj], dtype=np.int32),
-        traj_b0=np.array([t["b0"] for _, t in traj], dtype=np.float32).reshape(-1, H, W),
+        traj_b0=np.stack([t["b0"] for _, t in traj]).astype(np.float32),
         traj_offset=offsets,
         traj_len=lens.astype(np.int32),
         traj_success=np.ones(len(traj), dtype=bool),
         traj_collisions=np.array([t["collisions"] for _, t in traj], dtype=np.int32),
-        step_state=cat("state", np.int32),
-        step_action=cat("action", np.int8),
-        step_obs=cat("obs", np.uint8),
-        step_image=np.concatenate([2 * e + t["gate"] for e, t in traj]).astype(np.int32) if traj else np.zeros(0, np.int32),
+        step_state=np.concatenate([t["state"] for _, t in traj]).astype(np.int32),
+        step_action=np.concatenate([t["action"] for _, t in traj]).astype(np.int8),
+        step_obs=np.concatenate([t["obs"] for _, t in traj]).astype(np.uint8),
+        step_image=np.concatenate([2 * i + t["gate"] for i, t in traj]).astype(np.int32),
     )
