@@ -294,6 +294,10 @@ def test_interrupt_and_resume_equals_uninterrupted(dataset, tmp_path, monkeypatc
     with pytest.raises(Crash):
         trainer_mod.Trainer(cfg, tmp_path / "resumed", RT).run()
     assert calls["n"] == 1 and len(read_log(tmp_path / "resumed")) == 5
+    # Snakemake deletes a failed job's outputs; the resume state rebuilds them
+    for p in ["best.pt", "log.csv", "snapshots/epoch_0002.pt", "snapshots/epoch_0004.pt"]:
+        (tmp_path / "resumed" / p).unlink()
+    (tmp_path / "resumed" / "snapshots").rmdir()
     monkeypatch.setattr(trainer_mod.ckpt, "save_torch", real_save)
     res = trainer_mod.Trainer(cfg, tmp_path / "resumed", RT).run()
     assert res.resumed_from == 4 and res.epochs == full.epochs and res.best_epoch == full.best_epoch
@@ -339,6 +343,11 @@ def test_best_snapshots_and_wall_clock(dataset, tmp_path):
     assert_same_weights(best["state_dict"], state["model"])  # the converged policy is the best one
     cfg_json = json.loads((tmp_path / "run" / "config.json").read_text())
     assert cfg_json["train"]["max_epochs"] == 7 and cfg_json["model_config"]["kind"] == "qmdpnet"
+
+
+def test_snapshot_dir_exists_before_the_first_snapshot(dataset, tmp_path):
+    trainer_mod.Trainer(small_cfg(dataset, max_epochs=1, snapshot_every=50), tmp_path / "run", RT).run()
+    assert (tmp_path / "run" / "snapshots").is_dir() and not any((tmp_path / "run" / "snapshots").iterdir())
 
 
 def test_curriculum_stages_count_epochs_cumulatively(dataset, tmp_path):

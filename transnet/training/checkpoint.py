@@ -10,6 +10,7 @@ also loads with ``weights_only=True``); the trainer defines its content.
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,11 @@ def cpu_state_dict(module: torch.nn.Module) -> dict[str, torch.Tensor]:
 def save_torch(path: str | Path, obj) -> None:
     with atomic_path(path, suffix=".pt") as tmp:
         torch.save(obj, tmp)
+
+
+def copy_file(src: str | Path, dst: str | Path) -> None:
+    with atomic_path(dst, suffix=Path(dst).suffix) as tmp:
+        shutil.copyfile(src, tmp)
 
 
 def load_torch(path: str | Path):

@@ -6,6 +6,7 @@ Output directory:
     best.pt                best weights so far; at the end the converged policy
     snapshots/epoch_NNNN.pt current weights after every ``snapshot_every`` epochs
     resume/state.pt        everything needed to continue after the last completed epoch
+    resume/snapshots/      the trainer's own copy of every snapshot (outputs are rebuilt from resume/)
 
 Epochs are counted as *epochs completed* (the first epoch is 1) in the log and in checkpoints.
 After every epoch the outputs are written first and ``resume/state.pt`` last, each atomically, so
@@ -199,9 +200,22 @@ class Trainer:
                         repr(r["lr"]), r["decays"], r["best_epoch"], r["stage"]])
         atomic_write_text(self.out / "log.csv", buf.getvalue())
 
+    def _republish(self, state: dict) -> None:
+        """Rewrite the published outputs from the resume state, in case something deleted them.
+
+        (Snakemake deletes a failed job's declared outputs: ``best.pt``, ``log.csv``, ``snapshots/``;
+        ``resume/`` keeps its own copy of every snapshot.) The files come out identical to before.
+        """
+        self._write_log(state["rows"])
+        ckpt.save_checkpoint(self.out / "best.pt", self.model_config, state["best_state"], state["best_epoch"],
+                             state["best_seconds"], "best")
+        for kept in sorted((self.out / "resume" / "snapshots").glob("epoch_*.pt")):
+            if int(kept.stem.split("_")[1]) <= state["epoch"] and not (self.out / "snapshots" / kept.name).is_file():
+                ckpt.copy_file(kept, self.out / "snapshots" / kept.name)
+
     def _remove_stale_temporaries(self) -> None:
         """A kill -9 inside ``atomic_path`` leaves its hidden ``.NAME.*.tmp``; nothing else is partial."""
-        for d in (self.out, self.out / "snapshots", self.out / "resume"):
+        for d in (self.out, self.out / "snapshots", self.out / "resume", self.out / "resume" / "snapshots"):
             if d.is_dir():
                 for p in d.glob(".*.tmp"):
                     p.unlink(missing_ok=True)
@@ -224,8 +238,11 @@ class Trainer:
         except OSError as exc:
             raise TransnetError(f"{self.out}: cannot create the run directory ({exc.strerror or exc})") from None
         self._remove_stale_temporaries()
+        (self.out / "snapshots").mkdir(exist_ok=True)  # exists even before the first snapshot (Snakemake output)
         if state is None:
             atomic_write_json(self.out / "config.json", self.record)
+        else:
+            self._republish(state)
         if state is not None and state["finished"]:
             s = state["result"]
             _say(f"{self.out}: training already complete ({s['epochs']} epochs, best epoch {s['best_epoch']})")
@@ -295,8 +312,10 @@ class Trainer:
                     best_state, best_seconds = ckpt.cpu_state_dict(model), seconds
                     ckpt.save_checkpoint(self.out / "best.pt", self.model_config, best_state, epoch, seconds, "best")
                 if epoch % cfg.snapshot_every == 0:
-                    ckpt.save_checkpoint(self.out / "snapshots" / ckpt.snapshot_name(epoch), self.model_config,
-                                         ckpt.cpu_state_dict(model), epoch, seconds, "snapshot")
+                    kept = self.out / "resume" / "snapshots" / ckpt.snapshot_name(epoch)
+                    ckpt.save_checkpoint(kept, self.model_config, ckpt.cpu_state_dict(model), epoch, seconds,
+                                         "snapshot")
+                    ckpt.copy_file(kept, self.out / "snapshots" / kept.name)
                 rows.append({"epoch": epoch, "seconds": seconds, "train_loss": train_loss, "valid_loss": valid_loss,
                              "lr": lr_used, "decays": decays_used, "best_epoch": best_epoch,
                              "stage": stage})
@@ -334,6 +353,7 @@ class Trainer:
                     "format": STATE_FORMAT, "identity": identity(self.record), "finished": finished,
                     "result": result, "stage": stage, "epoch": epoch, "seconds": seconds, "rows": rows,
                     "model": ckpt.cpu_state_dict(model), "best_state": best_state, "best_seconds": best_seconds,
+                    "best_epoch": best_epoch,
                     "optimizer": _cpu(opt.state_dict()), "schedule": schedule.state_dict(),
                     "streams": streams.state_dict(), "belief": belief.detach().cpu(), "rng": ckpt.rng_state(),
                 })
