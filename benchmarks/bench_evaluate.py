@@ -4,6 +4,8 @@
                                         [--map GRID.npz] [--one-at-a-time 20] [--skip-hospital]
 
 Cases:
+* the QMDP-Net authors' weights on their 500 test scenarios (when ../shared is there): trained, so episodes end
+  after ~7 steps and the batch shrinks (finished episodes are dropped);
 * 500 Grid 10x10 S scenarios (p_move 0.8, p_obs 0.9, limit 80, K 30) for QMDP-Net and TransNet, random-init
   networks. A random network rarely reaches the goal, so most episodes run all 80 steps: the slow case.
 * the same networks one scenario at a time (the first ``--one-at-a-time`` scenarios), to show what batching buys.
@@ -65,14 +67,22 @@ def subset(sc: ScenarioSet, rows) -> ScenarioSet:
 
 
 def timed(fn):
-    t0 = time.perf_counter()
+    """-> (result, wall seconds, CPU seconds of this process). With one thread on a shared machine the CPU
+    time is the steadier figure: it does not count the time other processes hold the cores."""
+    t0, c0 = time.perf_counter(), time.process_time()
     out = fn()
-    return out, time.perf_counter() - t0
+    return out, time.perf_counter() - t0, time.process_time() - c0
+
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "qmdpnet_reference"
 
 
 def net_for(kind: str, device) -> torch.nn.Module:
-    torch.manual_seed(0)
-    return build_model(ModelConfig(kind=kind))
+    if kind == "authors":
+        from transnet.models.authors import load_authors_npz
+
+        return load_authors_npz(SHARED / "grid10_det_weights.npz")
+    return build_model(ModelConfig(kind=kind), seed=0)
 
 
 def sync(device):
@@ -94,21 +104,23 @@ def bench(kind: str, sc: ScenarioSet, device, label: str, one_at_a_time: int = 0
     agent = TimedAgent(net_for(kind, device), k=int(sc.meta["K"]), device=device)
     evaluate(agent, subset(sc, slice(0, 2)))  # warm-up (allocator, kernels)
     sync(device)
-    res, secs = timed(lambda: evaluate(agent, sc))
+    res, secs, cpu = timed(lambda: evaluate(agent, sc))
     sync(device)
     n = sc.num_scenarios
     per = secs / n
     steps = int(res.steps.max())
-    versus = (f"  vs authors {AUTHORS_S_PER_SCENARIO[0] / per:5.0f}x-{AUTHORS_S_PER_SCENARIO[1] / per:.0f}x faster"
+    lo, hi = AUTHORS_S_PER_SCENARIO
+    versus = (f"  vs authors: wall {lo / per:.0f}x-{hi / per:.0f}x, CPU {lo * n / cpu:.0f}x-{hi * n / cpu:.0f}x faster"
               if compare else "")
     print(f"{label:<28s} {kind:<9s} batched     n={n:4d}  {secs:8.3f} s  {per * 1e3:9.3f} ms/scenario  "
           f"(plan {agent.plan_seconds:6.3f} s, {(secs - agent.plan_seconds) / steps * 1e3:7.2f} ms/step of the batch)"
-          f"  mean steps {res.steps.mean():5.1f}  SR {100 * res.success.mean():5.1f} %{versus}")
+          f"  CPU {cpu / n * 1e3:9.3f} ms/scenario  mean steps {res.steps.mean():5.1f}  "
+          f"SR {100 * res.success.mean():5.1f} %{versus}")
     if one_at_a_time:
         m = min(one_at_a_time, n)
-        _, secs1 = timed(lambda: [evaluate(agent, subset(sc, slice(i, i + 1))) for i in range(m)])
+        _, secs1, cpu1 = timed(lambda: [evaluate(agent, subset(sc, slice(i, i + 1))) for i in range(m)])
         print(f"{label:<28s} {kind:<9s} one-by-one  n={m:4d}  {secs1:8.3f} s  {secs1 / m * 1e3:9.3f} ms/scenario  "
-              f"(batching: {secs1 / m / per:.0f}x)")
+              f"CPU {cpu1 / m * 1e3:9.3f} ms/scenario  (batching: {cpu1 / m / (cpu / n):.0f}x in CPU time)")
 
 
 def main() -> None:
@@ -124,6 +136,14 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
     print(f"device {device}, torch threads {torch.get_num_threads()}, torch {torch.__version__}")
+    if (SHARED / "grid10_det_test.hdf5").is_file():
+        # the like-for-like case: their trained weights on their 500 test scenarios (episodes end early)
+        from transnet.data.qmdpnet_hdf5 import read_qmdpnet_scenarios
+
+        qn = read_qmdpnet_scenarios(SHARED / "grid10_det_test.hdf5", SHARED / "params.json")
+        bench("authors", qn, device, "QN test set 10x10 D", args.one_at_a_time)
+    else:
+        print(f"(no {SHARED}: skipping the authors' weights on their test set)")
     grid10 = synthetic_set(args.n, 10, 10, limit=80, K=30, seed=0)
     for kind in ("qmdpnet", "transnet"):
         bench(kind, grid10, device, "Grid 10x10 S", args.one_at_a_time)
