@@ -535,3 +535,13 @@ def test_cli_network_checkpoint_matches_the_python_api(tmp_path, stochastic_set)
         from transnet.evaluation.agents import load_checkpoint
 
         load_checkpoint(tmp_path / "bad.pt")
+
+
+def test_malformed_scenario_sets_fail_with_one_line():
+    sc = scenario_set(corridor()[None], [0, 0], [8, 9], [12, 12], limit=10)
+    sc.scen_goal = np.array([12, 99], np.int32)
+    with pytest.raises(TransnetError, match="scen_goal"):
+        build_sim(sc)
+    sc = scenario_set(corridor()[None], [0, 1], [8, 9], [12, 12], limit=10)
+    with pytest.raises(TransnetError, match="scen_env"):
+        build_sim(sc)

@@ -99,7 +99,7 @@ class NetworkAgent:
         self.belief = self.net.belief_step(self.ctx, self.belief, a, o)
         logits = self.net.policy(self.ctx, self.belief)
         actions = np.full(len(prev_action), STAY, dtype=np.int64)
-        actions[self.rows] = np.argmax(logits.float().cpu().numpy(), axis=1)  # first index on ties
+        actions[self.rows] = np.argmax(logits.double().cpu().numpy(), axis=1)  # exact upcast; first index on ties
         return actions
 
     @torch.inference_mode()

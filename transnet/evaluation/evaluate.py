@@ -74,6 +74,13 @@ def build_sim(sc: ScenarioSet, repeats: int = 1, select: np.ndarray | None = Non
                             f"H, W = {H}, {W}")
     if len(sc.scen_env) and (sc.scen_env.min() < 0 or sc.scen_env.max() >= len(sc.maps)):
         raise TransnetError(f"scenario set: key 'scen_env' indexes beyond the {len(sc.maps)} maps")
+    for key in ("scen_env", "scen_start", "scen_goal", "scen_b0", "scen_seed"):
+        if len(getattr(sc, key)) != n_scen:
+            raise TransnetError(f"scenario set: key {key!r} has {len(getattr(sc, key))} rows; expected {n_scen}")
+    for key in ("scen_start", "scen_goal"):
+        cells = getattr(sc, key)
+        if len(cells) and (cells.min() < 0 or cells.max() >= H * W):
+            raise TransnetError(f"scenario set: key {key!r} holds cells outside 0..{H * W - 1}")
     limit = int(sc.meta["limit"])
     ep_scen = np.repeat(scen, repeats)
     ep_rep = np.tile(np.arange(repeats), len(scen))
