@@ -23,7 +23,8 @@ Acting: argmax_a sum_{s,g} b(s, g) Q(s, g, a), lowest index on ties.
 The model is a ``transnet.expert.SuccessorModel`` with K = 10 outcomes (executed direction d x gate kept /
 toggled), so value iteration, the QMDP action and the Bayes step are the 2-D expert's own functions.
 Option ``exact_expert`` (not in SPEC; offered for symmetry with the 2-D expert): the same (cell, gate) model with
-QN's rewards, an absorbing goal, converged Jacobi VI with gamma and Q = sum T (R + gamma V), exact likelihood.
+QN's rewards, an absorbing goal (in VI and in the belief), converged VI with gamma and Q = sum T (R + gamma V)
+(float32, as QN), exact likelihood.
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ class DynamicExpertConfig:
     value_floor: bool = True  # LCI's max(0, .)
     exact_z: bool = False  # exact bit likelihood instead of the LCI binomial factor
     exact_expert: bool = False  # QN-style rewards / absorbing goal / converged VI on the same (cell, gate) model
-    tol: float = 1e-6  # exact_expert: convergence threshold of max |dV|
+    tol: float = 1e-9  # exact_expert: convergence threshold of max |dV| (as transnet.expert)
     max_iter: int = 10_000
 
     def num_sweeps(self, H: int, W: int) -> int:
@@ -125,7 +126,8 @@ def plan(grids: np.ndarray, goals: np.ndarray, p_move, cfg: DynamicExpertConfig 
     model = dynamic_model(grids, goals, p_move, cfg)
     if cfg.exact_expert:
         V = converged_vi(model, cfg.gamma, cfg.tol, cfg.max_iter)
-        return q_values(model, V, cfg.gamma)
+        # float32 Q as QN stores it (and as transnet.expert does): near-ties become exact ties
+        return q_values(model, V, cfg.gamma).astype(np.float32).astype(np.float64)
     groups = sweep_groups(H, W, model.valid.any(axis=0))
     V = gauss_seidel_vi(model, groups, cfg.num_sweeps(H, W), cfg.gamma, cfg.value_floor)
     return q_values(model, V, 1.0)
@@ -145,6 +147,7 @@ class DynamicExpert:
         if sim.gates is None:
             raise TransnetError("the V2 expert needs a simulation with gates (a dynamic-maze scenario set)")
         self.sim = sim
+        self.goals = np.asarray(sim.goals, dtype=np.int64)
         grids = np.asarray(sim.gates.grids, dtype=np.uint8)  # (N, 2, H, W)
         N, _, H, W = grids.shape
         self.shape = (H, W)
@@ -162,7 +165,13 @@ class DynamicExpert:
         n = len(rows)
         b = self.belief[rows] * self.free[rows]
         dir_probs = self.slip[rows, action]  # (n, 5)
+        if self.cfg.exact_expert:  # QN's absorbing goal: its mass does not move (the gate still may toggle)
+            flat = b.reshape(n, 2, -1)
+            at_goal = flat[np.arange(n), :, self.goals[rows]].copy()  # (n, 2)
+            flat[np.arange(n), :, self.goals[rows]] = 0.0
         moved = np.stack([predict(b[:, g], self.blocked[rows, g], dir_probs) for g in (0, 1)], axis=1)
+        if self.cfg.exact_expert:
+            moved.reshape(n, 2, -1)[np.arange(n), :, self.goals[rows]] += at_goal
         stay = self.cfg.gate_stay
         pred = stay * moved + (1.0 - stay) * moved[:, ::-1]  # (n, g', H, W)
         lik = np.stack([obs_likelihood(self.true_bits[rows, g], obs, self.p_obs[rows], binomial=self.cfg.binomial_z)
