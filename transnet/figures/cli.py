@@ -58,7 +58,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--vmax", type=_vmax, default=1.0, help="top of the colour scale, or 'auto' (default 1)")
     p.add_argument("--annotate", choices=("auto", "always", "never"), default="auto",
                    help="probabilities on the sheet (auto: when |C| <= 16)")
-    p.add_argument("--pdf", action="store_true", help="also write the PDF (or PNG) sibling")
+    p.add_argument("--pdf", action="store_true", help="also write the PDF (or PNG) sibling of --out")
     p.set_defaults(_kind_run=_run_kernels)
 
     p = kinds.add_parser("curves", help="loss and learning-rate curves of training runs",
@@ -116,7 +116,7 @@ def _run_kernels(args) -> None:
         loaded = [kernels.load_kernels(c, args.which) for c in args.checkpoint]
         pick = next((k for k in loaded if k.num_classes > 1), loaded[0])
         annotate = {"auto": None, "always": True, "never": False}[args.annotate]
-        written += kernels.save_sheet(pick, args.sheet, vmax=args.vmax, annotate=annotate, pdf=args.pdf)
+        written += kernels.save_sheet(pick, args.sheet, vmax=args.vmax, annotate=annotate)  # --pdf: --out only
     _report(written)
 
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from matplotlib.ticker import MaxNLocator
 
 from transnet.errors import TransnetError
 from transnet.figures.style import colour_of, name_of, new_figure, save_figure
@@ -132,6 +133,8 @@ def plot_curves(runs: list[RunLog], out: str | Path, title: str = "", x: str = "
         ax_lr.set_yscale("log")
     ax_lr.set_ylabel("learning rate")
     ax_lr.set_xlabel("epoch" if x == "epoch" else "training time (s)")
+    if x == "epoch":
+        ax_lr.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax_lr.grid(alpha=0.3)
     ax_lr.legend(fontsize=6.5, loc="lower left")
     return save_figure(fig, out, pdf=pdf)
