@@ -19,6 +19,7 @@ class DomainSpec:
     p_obstacle: float = 0.25  # random grids only
     image_variant: str = "plain"  # dynamic mazes: "v1" (no marking) | "v2" (open gate = 2)
     swap_prob: float = 0.0  # per-step swap probability during evaluation (dynamic mazes)
+    v2_marking: str = "open"  # V2 image: value 2 on the open gate (paper) | "closed" (LCI's get_map_params)
 
     def resolved_limit(self, H: int, W: int) -> int:
         return self.limit if self.limit is not None else 4 * (H + W)
@@ -50,4 +51,6 @@ def get_domain(name: str, **overrides) -> DomainSpec:
     for key in ("p_move", "p_obs", "p_obstacle", "swap_prob"):
         if key in overrides and not 0.0 <= float(overrides[key]) <= 1.0:
             raise TransnetError(f"--{key.replace('_', '-')} must be a probability in [0, 1], got {overrides[key]}")
+    if overrides.get("v2_marking", "open") not in ("open", "closed"):
+        raise TransnetError(f"--v2-marking must be 'open' or 'closed', got {overrides['v2_marking']!r}")
     return replace(spec, **overrides) if overrides else spec
