@@ -118,6 +118,12 @@ def test_v2_blocked_class_and_descriptions():
     assert kernels.class_description(1 + 2 + 4, 1) == "c=7: obstacles N, S, E"
 
 
+def test_colour_scale():
+    assert kernels.colour_scale([np.array([0.1, 0.3])], 1.0) == (0.0, 1.0)
+    assert kernels.colour_scale([np.array([0.1, 0.3]), np.array([0.2, 0.4])], None) == (0.1, 0.4)
+    assert kernels.colour_scale([np.full(9, 1 / 9)], None) == (0.0, 1 / 9)  # flat kernels: no zero-width scale
+
+
 def test_filter_orientation_matches_the_belief_prediction(ckpts):
     """Displayed filter kernel [i, j] = probability of moving by (i - 1, j - 1): check with the model's own
     prediction of a point belief."""

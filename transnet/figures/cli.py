@@ -55,7 +55,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--classes", type=_int_list, default=None,
                    help="TransNet classes to show, e.g. 0,2 (default: 0 and the class blocked in the move's "
                         "direction: 0,2 for South)")
-    p.add_argument("--vmax", type=_vmax, default=1.0, help="top of the colour scale, or 'auto' (default 1)")
+    p.add_argument("--vmax", type=_vmax, default=1.0, help="colour scale 0..VMAX, or 'auto' for the data's own min..max (default 1)")
     p.add_argument("--annotate", choices=("auto", "always", "never"), default="auto",
                    help="probabilities on the sheet (auto: when |C| <= 16)")
     p.add_argument("--pdf", action="store_true", help="also write the PDF (or PNG) sibling of --out")

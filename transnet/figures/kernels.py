@@ -128,12 +128,14 @@ def load_kernels(path: str | Path, which: str = "planner") -> Kernels:
 
 # --- drawing -------------------------------------------------------------------------------------
 
-def _annotate(ax, k: np.ndarray, vmax: float, x0: float = 0.0, y0: float = 0.0, fontsize: float = 9.0) -> None:
+def _annotate(ax, k: np.ndarray, scale: tuple[float, float], x0: float = 0.0, y0: float = 0.0,
+              fontsize: float = 9.0) -> None:
+    lo, hi = scale
     for i in range(3):
         for j in range(3):
             p = float(k[i, j])
             # Text must stay readable on both ends of the diverging map.
-            colour = "white" if abs(p / vmax - 0.5) > 0.32 else "black"
+            colour = "white" if abs((p - lo) / (hi - lo) - 0.5) > 0.32 else "black"
             ax.text(x0 + j, y0 + i, f"{p:.2f}", ha="center", va="center", fontsize=fontsize, color=colour)
 
 
@@ -160,7 +162,16 @@ def panels_for(kernels: Kernels, action: int = 1, classes: list[int] | None = No
             for c in chosen]
 
 
-def kernel_figure(panels: list[tuple[str, np.ndarray]], vmax: float = 1.0):
+def colour_scale(arrays, vmax: float | None) -> tuple[float, float]:
+    """(vmin, vmax): 0..vmax, or with ``vmax=None`` the data's own range (for nearly uniform kernels)."""
+    if vmax is not None:
+        return 0.0, float(vmax)
+    lo = min(float(np.min(a)) for a in arrays)
+    hi = max(float(np.max(a)) for a in arrays)
+    return (lo, hi) if hi > lo else (0.0, max(hi, 1e-12))
+
+
+def kernel_figure(panels: list[tuple[str, np.ndarray]], scale: tuple[float, float] = (0.0, 1.0)):
     """One heat map per panel with the probability written in each cell, one shared colour bar."""
     if not panels:
         raise TransnetError("kernels: nothing to draw")
@@ -169,8 +180,8 @@ def kernel_figure(panels: list[tuple[str, np.ndarray]], vmax: float = 1.0):
     axes = fig.subplots(1, n, squeeze=False)[0]
     image = None
     for ax, (title, k) in zip(axes, panels):
-        image = ax.imshow(k, cmap=CMAP, vmin=0.0, vmax=vmax, interpolation="nearest")
-        _annotate(ax, k, vmax)
+        image = ax.imshow(k, cmap=CMAP, vmin=scale[0], vmax=scale[1], interpolation="nearest")
+        _annotate(ax, k, scale)
         ax.set_title(title, fontsize=8)
         ax.set_xticks(range(3), ["W", "·", "E"])
         ax.set_yticks(range(3), ["N", "·", "S"])
@@ -204,7 +215,7 @@ def sheet_mosaic(probs: np.ndarray) -> tuple[np.ndarray, list[tuple[int, int, in
     return mosaic, tiles
 
 
-def sheet_figure(kernels: Kernels, vmax: float = 1.0, annotate: bool | None = None):
+def sheet_figure(kernels: Kernels, scale: tuple[float, float] = (0.0, 1.0), annotate: bool | None = None):
     """Every class (rows, in groups) x every action (columns) of one checkpoint on one sheet."""
     A, C = kernels.probs.shape[:2]
     groups, rows = sheet_layout(C)
@@ -216,10 +227,11 @@ def sheet_figure(kernels: Kernels, vmax: float = 1.0, annotate: bool | None = No
     fig = new_figure(width, height)
     ax = fig.add_subplot()
     cmap = matplotlib.colormaps[CMAP].with_extremes(bad="white")  # the gaps between tiles
-    image = ax.imshow(np.ma.masked_invalid(mosaic), cmap=cmap, vmin=0.0, vmax=vmax, interpolation="nearest")
+    image = ax.imshow(np.ma.masked_invalid(mosaic), cmap=cmap, vmin=scale[0], vmax=scale[1],
+                      interpolation="nearest")
     if annotate:
         for a, c, r0, c0 in tiles:
-            _annotate(ax, kernels.probs[a, c], vmax, x0=c0, y0=r0, fontsize=4.2)
+            _annotate(ax, kernels.probs[a, c], scale, x0=c0, y0=r0, fontsize=4.2)
     group_w = A * 4 - 1
     label = (lambda c: class_label(c, kernels.max_feature)) if C > 1 else (lambda c: "all states")
     for c in range(C):  # each label sits in the gap left of its group
@@ -248,11 +260,10 @@ def plot_kernels(checkpoints: list[str | Path], out: str | Path, which: str = "p
     panels = []
     for path in checkpoints:
         panels += panels_for(load_kernels(path, which), action, classes)
-    top = vmax if vmax is not None else max(float(k.max()) for _, k in panels)
-    return save_figure(kernel_figure(panels, vmax=top), out, pdf=pdf)
+    return save_figure(kernel_figure(panels, colour_scale([k for _, k in panels], vmax)), out, pdf=pdf)
 
 
 def save_sheet(kernels: Kernels, out: str | Path, vmax: float | None = 1.0, annotate: bool | None = None,
                pdf: bool = False) -> list[Path]:
-    top = vmax if vmax is not None else float(kernels.probs.max())
-    return save_figure(sheet_figure(kernels, vmax=top, annotate=annotate), out, pdf=pdf)
+    scale = colour_scale([kernels.probs], vmax)
+    return save_figure(sheet_figure(kernels, scale, annotate=annotate), out, pdf=pdf)
