@@ -51,7 +51,8 @@ def synthetic_dataset(path: Path, envs: int, per_env: int, mean_len: float, H: i
         maps=maps, images=maps, traj_env=np.repeat(np.arange(envs), per_env), traj_start=rng.integers(0, H * W, n),
         traj_goal=rng.integers(0, H * W, n), traj_b0=b0, traj_offset=offsets, traj_len=lens,
         traj_success=np.ones(n, bool), traj_collisions=np.zeros(n), step_state=rng.integers(0, H * W, S),
-        step_action=actions, step_obs=rng.integers(0, 16, S), step_image=np.repeat(np.arange(envs), per_env).repeat(lens),
+        step_action=actions, step_obs=rng.integers(0, 16, S),
+        step_image=np.repeat(np.arange(envs), per_env).repeat(lens),
     ))
 
 

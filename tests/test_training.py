@@ -30,7 +30,16 @@ from transnet.training.schedule import PlateauSchedule
 from transnet.training.streams import TrainStreams, block_counts, gather_blocks, validation_plan
 
 REPO = Path(__file__).resolve().parents[1]
-torch.set_num_threads(1)
+
+
+@pytest.fixture(autouse=True)
+def _restore_process_state():
+    """Trainer.run sets torch's thread count and seeds the global RNGs: undo it for the other test files."""
+    threads, np_state, torch_state = torch.get_num_threads(), np.random.get_state(), torch.get_rng_state()
+    yield
+    torch.set_num_threads(threads)
+    np.random.set_state(np_state)
+    torch.set_rng_state(torch_state)
 
 
 # --- fixtures -------------------------------------------------------------------------------------
@@ -413,7 +422,8 @@ def test_bad_input_one_line_error_and_no_output(case, tmp_path, capsys):
     assert code == 2 and err.startswith("error: ") and "\n" not in err
     assert not out.exists()
     expected = {"missing": "not found", "not_npz": "not a readable", "no_key": "step_obs", "meta": "'H'",
-                "v2_on_binary": "81-class", "v2_meta_binary": "binary", "neg_epochs": "max_epochs", "few": "fewer than one batch"}[case]
+                "v2_on_binary": "81-class", "v2_meta_binary": "binary", "neg_epochs": "max_epochs",
+                "few": "fewer than one batch"}[case]
     assert expected in err
 
 

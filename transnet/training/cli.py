@@ -16,7 +16,8 @@ _FIELDS = {
     "data": "data", "model": "model", "seed": "seed", "max_epochs": "max_epochs",
     "snapshot_every": "snapshot_every", "exact_belief": "exact_belief", "hidden": "hidden",
     "k": "k_iterations", "max_feature": "max_feature", "image_encoding": "image_encoding",
-    "batch_size": "batch_size", "bptt_steps": "bptt_steps", "curriculum": "curriculum", "train_fraction": "train_fraction",
+    "batch_size": "batch_size", "bptt_steps": "bptt_steps", "curriculum": "curriculum",
+    "train_fraction": "train_fraction",
     "lr": "lr", "patience_first": "patience_first", "patience_rest": "patience_rest",
     "max_decays": "max_decays",
 }

@@ -54,9 +54,11 @@ class TrainConfig:
             (self.max_epochs >= 1, f"max_epochs must be >= 1, got {self.max_epochs}"),
             (self.snapshot_every >= 1, f"snapshot_every must be >= 1, got {self.snapshot_every}"),
             (self.hidden >= 1, f"hidden must be >= 1, got {self.hidden}"),
-            (self.k_iterations is None or self.k_iterations >= 1, f"k_iterations must be >= 1, got {self.k_iterations}"),
+            (self.k_iterations is None or self.k_iterations >= 1,
+             f"k_iterations must be >= 1, got {self.k_iterations}"),
             (self.max_feature in (None, 1, 2), f"max_feature must be 1 or 2, got {self.max_feature}"),
-            (self.image_encoding in ("raw", "onehot"), f"image_encoding must be raw or onehot, got {self.image_encoding!r}"),
+            (self.image_encoding in ("raw", "onehot"),
+             f"image_encoding must be raw or onehot, got {self.image_encoding!r}"),
             (self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}"),
             (self.bptt_steps >= 1, f"bptt_steps must be >= 1, got {self.bptt_steps}"),
             (len(self.curriculum) >= 1 and min(self.curriculum) >= 1,
@@ -152,14 +154,3 @@ def read_run_record(path: str | Path) -> dict:
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise TransnetError(f"{path}: not a training config.json ({exc!r})") from None
     return record
-
-
-def default_of(name: str):
-    for f in dataclasses.fields(TrainConfig):
-        if f.name == name:
-            return f.default
-    raise KeyError(name)
-
-
-__all__ = ["TrainConfig", "RuntimeConfig", "MODEL_KINDS", "file_sha256", "run_record", "identity",
-           "first_difference", "read_run_record", "default_of"]

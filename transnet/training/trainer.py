@@ -231,7 +231,8 @@ class Trainer:
             torch.backends.cudnn.deterministic = True
         state_path = self.out / "resume" / "state.pt"
         state = ckpt.load_torch(state_path) if state_path.is_file() else None
-        if state is not None and (state.get("format") != STATE_FORMAT or state.get("identity") != identity(self.record)):
+        if state is not None and (state.get("format") != STATE_FORMAT
+                                  or state.get("identity") != identity(self.record)):
             raise TransnetError(f"{state_path}: resume state of a different run or format; use a fresh --out-dir")
         try:
             self.out.mkdir(parents=True, exist_ok=True)
