@@ -77,12 +77,17 @@ def test_antidiagonal_gauss_seidel_equals_the_reference_loop(p_move, floor, gene
         model = replace(model, slip_p=None)
     H, W = grids.shape[1:]
     groups = antidiagonal_groups(H, W, model.valid.any(axis=0))
-    fast = gauss_seidel_vi(model, groups, sweeps=6, gamma=0.99, floor=floor)
     ref = reference_gauss_seidel(model, H, W, sweeps=6, gamma=0.99, floor=floor)
-    np.testing.assert_array_equal(fast, ref)
+    np.testing.assert_array_equal(gauss_seidel_vi(model, groups, sweeps=6, gamma=0.99, floor=floor), ref)
+    # pipelined sweeps (several anti-diagonals of successive sweeps at once) give the same bits
+    np.testing.assert_array_equal(gauss_seidel_vi(model, groups, sweeps=6, gamma=0.99, floor=floor, reach=1), ref)
+    # and with a larger declared reach (a coarser but still valid schedule)
+    np.testing.assert_array_equal(gauss_seidel_vi(model, groups, sweeps=6, gamma=0.99, floor=floor, reach=3), ref)
     # the order matters: row-by-row groups (not a valid schedule) or Jacobi give other values
     rows = [np.arange(r * W, (r + 1) * W) for r in range(H)]
     assert not np.array_equal(gauss_seidel_vi(model, rows, 6, 0.99, floor), ref)
+    # a wrong reach (0: no dependency between neighbouring diagonals assumed) breaks it too
+    assert not np.array_equal(gauss_seidel_vi(model, groups, 6, 0.99, floor, reach=0), ref)
 
 
 def test_slip_shortcut_agrees_with_the_generic_sum():
@@ -91,6 +96,18 @@ def test_slip_shortcut_agrees_with_the_generic_sum():
     V = np.random.default_rng(0).random((4, grids[0].size))
     np.testing.assert_allclose(backup(model, V, None, 0.99), backup(replace(model, slip_p=None), V, None, 0.99),
                                rtol=1e-13, atol=1e-13)
+
+
+def test_pipelined_sweeps_on_a_long_thin_map_and_one_group():
+    grid = np.ones((3, 40), dtype=np.uint8)
+    grid[1, 1:39] = 0
+    model = grid_model(grid[None], np.array([45]), np.array([0.8]))
+    groups = antidiagonal_groups(3, 40, model.valid[0])
+    for sweeps in (1, 2, 7, 60):
+        np.testing.assert_array_equal(gauss_seidel_vi(model, groups, sweeps, reach=1),
+                                      gauss_seidel_vi(model, groups, sweeps))
+    one = [np.array([41])]
+    np.testing.assert_array_equal(gauss_seidel_vi(model, one, 5, reach=1), gauss_seidel_vi(model, one, 5))
 
 
 def test_antidiagonals_cover_every_cell_once_in_order():

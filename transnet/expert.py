@@ -65,12 +65,12 @@ class SuccessorModel:
     slip_p: np.ndarray | None = None
 
     def slip_coefficients(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """((N, 1, 1) p - q, (N, 1) q) for the fast backup, or None."""
+        """((N, 1) p - q, (N, 1) q) for the fast backup, or None."""
         if self.slip_p is None:
             return None
         p = np.asarray(self.slip_p, dtype=np.float64)
         q = (1.0 - p) / 4.0
-        return (p - q)[:, None, None], q[:, None]
+        return (p - q)[:, None], q[:, None]
 
 
 # ---------------------------------------------------------------- 2-D grid model
@@ -151,51 +151,107 @@ def backup(model: SuccessorModel, V: np.ndarray, idx: np.ndarray | None, gamma: 
     Sums run over k in order with separate multiply and add (generic models), or as (p - q) ev_a + q Σ_k ev_k
     in order (slip models), so a scalar loop doing the same reproduces them bit for bit (see the tests).
     """
+    return np.stack(_backup_actions(model, V, idx, gamma), axis=-1)
+
+
+def _backup_actions(model: SuccessorModel, V: np.ndarray, idx, gamma: float) -> list[np.ndarray]:
+    N, S, _ = model.succ.shape
     succ = model.succ if idx is None else model.succ[:, idx]
     reward = model.reward if idx is None else model.reward[:, idx]
-    N, m, K = succ.shape
-    ev = np.take_along_axis(V, succ.reshape(N, m * K), axis=1).reshape(N, m, K)
-    return _combine(ev, reward, model.prob, model.slip_coefficients(), gamma)
+    flat = (succ + (np.arange(N, dtype=np.int64) * S)[:, None, None]).transpose(2, 0, 1)
+    return _action_values(V.reshape(-1)[flat], reward.transpose(2, 0, 1), model.prob, model.slip_coefficients(), gamma)
 
 
-def _combine(ev, reward, prob, slip, gamma):
-    """reward + gamma · Σ_k prob[a, k] ev[..., k]; ev (N, m, K), reward (N, m, A)."""
-    K = ev.shape[-1]
+def _action_values(ev, reward, prob, slip, gamma) -> list[np.ndarray]:
+    """[reward_a + gamma · Σ_k prob[a, k] ev_k for each a]: ev (K, N, m), reward (A, N, m) -> A arrays (N, m).
+
+    Outcome-first / action-first layouts keep every operation on contiguous (N, m) blocks.
+    """
+    K, A = len(ev), len(reward)
     if slip is not None:
         pq, q = slip
-        total = ev[..., 0]
+        total = ev[0]
         for k in range(1, K):
-            total = total + ev[..., k]
-        acc = ev * pq + (q * total)[..., None]
-    else:
-        acc = prob[:, None, :, 0] * ev[:, :, None, 0]
+            total = total + ev[k]
+        qt = q * total
+        return [reward[a] + gamma * (ev[a] * pq + qt) for a in range(A)]
+    out = []
+    for a in range(A):
+        acc = prob[:, a, 0, None] * ev[0]
         for k in range(1, K):
-            acc = acc + prob[:, None, :, k] * ev[:, :, None, k]
-    return reward + gamma * acc
+            acc = acc + prob[:, a, k, None] * ev[k]
+        out.append(reward[a] + gamma * acc)
+    return out
+
+
+def _max(values: list[np.ndarray]) -> np.ndarray:
+    best = values[0].copy()
+    for v in values[1:]:
+        np.maximum(best, v, out=best)
+    return best
 
 
 def gauss_seidel_vi(
-    model: SuccessorModel, groups: list[np.ndarray], sweeps: int, gamma: float = GAMMA, floor: bool = True
+    model: SuccessorModel,
+    groups: list[np.ndarray],
+    sweeps: int,
+    gamma: float = GAMMA,
+    floor: bool = True,
+    reach: int | None = None,
 ) -> np.ndarray:
     """In-place value iteration from V = 0: V (N, S) float64.
 
     ``groups`` lists states in update order; states inside one group must not read each other (anti-diagonals
     for the 2-D grid). Each update is V(s) <- max(0, max_a Q(s, a)) (without the 0 if ``floor`` is False);
     invalid states stay 0.
+
+    ``reach``: if every state of group j reads only groups j - reach .. j + reach (1 for anti-diagonals), the
+    sweeps are pipelined: group j of sweep t runs at step j + (reach + 1) t, together with the groups
+    reach + 1, 2 (reach + 1), ... further on in earlier sweeps. Each state still reads exactly the values the
+    plain sweep order gives it (its lower neighbours from this sweep, its upper ones from the previous), so
+    the result is bit-identical, in (G - 1) + (reach + 1)(sweeps - 1) + 1 vectorised steps instead of
+    G · sweeps. None: plain sweeps.
     """
     N, S, _ = model.succ.shape
     V = np.zeros((N, S), dtype=np.float64)
     flat_v = V.reshape(-1)
-    row0 = (np.arange(N, dtype=np.int64) * S)[:, None, None]
+    G = len(groups)
+    if not G or sweeps <= 0:
+        return V
+    row0 = (np.arange(N, dtype=np.int64) * S)[:, None]
     slip = model.slip_coefficients()
-    # per group: flat indices into V of the successors (N, m, K), flat indices of the group's own cells (N, m)
-    pre = [(model.succ[:, g] + row0, g[None, :] + row0[..., 0], model.reward[:, g], model.valid[:, g]) for g in groups]
-    for _ in range(sweeps):
-        for succ, cells, reward, valid in pre:
-            v = _combine(flat_v[succ], reward, model.prob, slip, gamma).max(axis=-1)
-            if floor:
-                v = np.maximum(v, 0.0)
-            flat_v[cells] = np.where(valid, v, 0.0)
+    succ_t = (model.succ + row0[..., None]).transpose(2, 0, 1)  # (K, N, S) flat indices into V
+    reward_t = model.reward.transpose(2, 0, 1)  # (A, N, S)
+
+    def prepare(cells):
+        return cells[None, :] + row0, succ_t[:, :, cells], reward_t[:, :, cells], model.valid[:, cells]
+
+    def update(cells, succ, reward, valid):
+        v = _max(_action_values(flat_v[succ], reward, model.prob, slip, gamma))
+        if floor:
+            np.maximum(v, 0.0, out=v)
+        flat_v[cells] = np.where(valid, v, 0.0)
+
+    if reach is None:
+        pre = [prepare(g) for g in groups]
+        for _ in range(sweeps):
+            for args in pre:
+                update(*args)
+        return V
+    period = int(reach) + 1
+    cache: dict[tuple[int, int], tuple] = {}  # the steady-state sets repeat every `period` steps
+    for step in range((G - 1) + period * (sweeps - 1) + 1):
+        lo = max(0, step - period * (sweeps - 1))
+        first = lo + (step - lo) % period
+        last = min(step, G - 1)
+        if first > last:
+            continue
+        key = (first, last)
+        if key not in cache:
+            if len(cache) > 2 * period:  # ramp-up / ramp-down sets are used once: keep the cache small
+                cache.clear()
+            cache[key] = prepare(np.concatenate([groups[j] for j in range(first, last + 1, period)]))
+        update(*cache[key])
     return V
 
 
@@ -212,25 +268,23 @@ def converged_vi(model: SuccessorModel, gamma: float = GAMMA, tol: float = 1e-9,
     if not 0.0 <= gamma < 1.0:
         raise ValueError(f"converged value iteration needs 0 <= gamma < 1, got {gamma}")
     N, S, K = model.succ.shape
+    A = model.prob.shape[1]
     lower = model.reward.reshape(N, -1).min(axis=-1, initial=0.0) / (1.0 - gamma)
     V = np.where(model.valid, lower[:, None], 0.0)
-    is_self = model.succ == np.arange(S)[None, :, None]  # (N, S, K)
-    p_self = (model.prob[:, None, :, :] * is_self[:, :, None, :]).sum(axis=-1)  # (N, S, A)
-    denom = 1.0 - gamma * p_self
+    is_self = (model.succ == np.arange(S)[None, :, None]).transpose(2, 0, 1)  # (K, N, S)
+    # (A, N, S): 1 - gamma T(s, a, s)
+    denom = np.stack([1.0 - gamma * sum(model.prob[:, a, k, None] * is_self[k] for k in range(K)) for a in range(A)])
+    succ_t = (model.succ + (np.arange(N, dtype=np.int64) * S)[:, None, None]).transpose(2, 0, 1)
+    reward_t = model.reward.transpose(2, 0, 1)
     rows = np.arange(N)
     for _ in range(max_iter):
         if not len(rows):
             break
-        Vr = V[rows]
-        ev = np.take_along_axis(Vr, model.succ[rows].reshape(len(rows), S * K), axis=1).reshape(len(rows), S, K)
-        ev = np.where(is_self[rows], 0.0, ev)
-        prob = model.prob[rows]
-        acc = prob[:, None, :, 0] * ev[:, :, None, 0]
-        for k in range(1, K):
-            acc = acc + prob[:, None, :, k] * ev[:, :, None, k]
-        sub = ((model.reward[rows] + gamma * acc) / denom[rows]).max(axis=-1)
+        ev = np.where(is_self[:, rows], 0.0, V.reshape(-1)[succ_t[:, rows]])  # self-loops solved below
+        vals = _action_values(ev, reward_t[:, rows], model.prob[rows], None, gamma)
+        sub = _max([v / denom[a, rows] for a, v in enumerate(vals)])
         sub = np.where(model.valid[rows], sub, 0.0)
-        delta = np.abs(sub - Vr).max(axis=-1)
+        delta = np.abs(sub - V[rows]).max(axis=-1)
         V[rows] = sub
         rows = rows[delta >= tol]
     return V
@@ -238,9 +292,8 @@ def converged_vi(model: SuccessorModel, gamma: float = GAMMA, tol: float = 1e-9,
 
 def q_values(model: SuccessorModel, V: np.ndarray, gamma: float) -> np.ndarray:
     """Action values laid out (N, A, S) (contiguous over states, for the belief-weighted sums); 0 on invalid states."""
-    q = backup(model, V, None, gamma)
-    q = np.where(model.valid[..., None], q, 0.0)
-    return np.ascontiguousarray(q.transpose(0, 2, 1))
+    q = np.stack(_backup_actions(model, V, None, gamma), axis=1)  # (N, A, S)
+    return np.where(model.valid[:, None, :], q, 0.0)
 
 
 def plan(grids: np.ndarray, goals: np.ndarray, p_move, cfg: ExpertConfig = ExpertConfig()) -> np.ndarray:
@@ -255,7 +308,7 @@ def plan(grids: np.ndarray, goals: np.ndarray, p_move, cfg: ExpertConfig = Exper
         return q_values(model, V, cfg.gamma).astype(np.float32).astype(np.float64)
     sweeps = cfg.sweeps if cfg.sweeps is not None else 3 * max(H, W)
     groups = antidiagonal_groups(H, W, model.valid.any(axis=0))
-    V = gauss_seidel_vi(model, groups, sweeps, cfg.gamma, cfg.value_floor)
+    V = gauss_seidel_vi(model, groups, sweeps, cfg.gamma, cfg.value_floor, reach=1)
     return q_values(model, V, cfg.gamma if cfg.gamma_in_q else 1.0)
 
 

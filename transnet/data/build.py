@@ -43,6 +43,7 @@ SPLITS = {"train": 0, "eval": 1}
 FIRST_ATTEMPTS_ALL_FAIL = 11  # [LCI env_generator.py]: drop the map if its first 11 attempts fail
 MAX_ATTEMPTS = 100  # per map: give up on a map that cannot give per_env successes
 MAX_MAP_REDRAWS = 50  # per slot; only reachable with a fixed map (generator "map")
+CHUNK_ENVS = 250  # environments per batch (speed only: results do not depend on it)
 
 
 def _shape(spec: DomainSpec, map_grid: np.ndarray | None) -> tuple[int, int]:
@@ -226,10 +227,13 @@ def build_dataset(
 
     bar = tqdm(total=envs * per_env, desc=f"generate {spec.name}", unit="traj", disable=not progress)
     try:
+        # Blocks of a few hundred environments: big enough to amortise numpy's per-call overhead, small enough
+        # for the working set to stay in cache (measured ~2x faster than one block of 2,000).
+        size = max(1, min(CHUNK_ENVS, math.ceil(envs / workers)))
         if workers == 1:
-            blocks = [_build_chunk((spec, seed, map_grid, range(envs), per_env, exact_expert, bar.update))]
+            blocks = [_build_chunk((spec, seed, map_grid, r, per_env, exact_expert, bar.update))
+                      for r in _chunks(envs, size)]
         else:
-            size = max(1, math.ceil(envs / (4 * workers)))
             jobs = [(spec, seed, map_grid, r, per_env, exact_expert, None) for r in _chunks(envs, size)]
             blocks = []
             with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
