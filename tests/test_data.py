@@ -130,6 +130,8 @@ BAD = [
     (["--domain", "map_s", "--map", "SMALL"], "at least 3x3"),
     (["--domain", "grid10_s", "--out", "/proc/nope/x.npz"], "not writable"),
     (["--domain", "grid10_s", "--out", "OUT.txt"], ".npz"),
+    (["--domain", "grid10_s", "--v2-marking", "closed"], "dynamic mazes only"),
+    (["--domain", "grid10_s", "--split", "eval", "--exact-expert"], "--split train"),
 ]
 
 

@@ -196,6 +196,11 @@ def _chunks(n: int, size: int) -> list[range]:
     return [range(i, min(n, i + size)) for i in range(0, n, size)]
 
 
+def _no_marking(spec: DomainSpec, v2_marking: str | None) -> None:
+    if v2_marking is not None:
+        raise TransnetError(f"--v2-marking applies to dynamic mazes only, not to domain {spec.name!r}")
+
+
 def _check_counts(envs: int, per_env: int) -> None:
     if envs < 1 or per_env < 1:
         raise TransnetError(f"--envs and --per-env must be >= 1, got {envs} and {per_env}")
@@ -211,14 +216,20 @@ def build_dataset(
     workers: int = 1,
     exact_expert: bool = False,
     progress: bool = True,
+    v2_marking: str | None = None,
 ) -> TrajectoryDataset:
-    """``envs`` environments x ``per_env`` successful expert trajectories (static domains)."""
+    """``envs`` environments x ``per_env`` successful expert trajectories.
+
+    ``v2_marking`` (dynamic mazes only, SPEC Q2): "open" (paper) or "closed" (LCI); None = the domain default.
+    """
     if spec.generator == "dynmaze":
         from transnet.domains import dynmaze
 
         return dynmaze.build_dataset(
-            spec, envs, per_env, seed, map_grid=map_grid, workers=workers, exact_expert=exact_expert, progress=progress
+            spec, envs, per_env, seed, map_grid=map_grid, workers=workers, exact_expert=exact_expert, progress=progress,
+            v2_marking=v2_marking,
         )
+    _no_marking(spec, v2_marking)
     _check_counts(envs, per_env)
     if workers < 1:
         raise TransnetError(f"--workers must be >= 1, got {workers}")
@@ -290,13 +301,20 @@ def _assemble(world: _World, env_results: list[dict], seed, envs, per_env, exact
 
 
 def build_scenarios(
-    spec: DomainSpec, envs: int, per_env: int, seed: int, *, map_grid: np.ndarray | None = None
+    spec: DomainSpec,
+    envs: int,
+    per_env: int,
+    seed: int,
+    *,
+    map_grid: np.ndarray | None = None,
+    v2_marking: str | None = None,
 ) -> ScenarioSet:
     """``envs`` fresh environments x ``per_env`` scenarios (map, start, goal, b0, noise seed) for evaluation."""
     if spec.generator == "dynmaze":
         from transnet.domains import dynmaze
 
-        return dynmaze.build_scenarios(spec, envs, per_env, seed, map_grid=map_grid)
+        return dynmaze.build_scenarios(spec, envs, per_env, seed, map_grid=map_grid, v2_marking=v2_marking)
+    _no_marking(spec, v2_marking)
     _check_counts(envs, per_env)
     world = _World(spec, seed, "eval", map_grid)
     maps, env_of, starts, goals, b0s, seeds = [], [], [], [], [], []

@@ -31,6 +31,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--p-move", type=float, default=None, help="override the domain's p_move")
     parser.add_argument("--p-obs", type=float, default=None, help="override the domain's p_obs")
     parser.add_argument("--limit", type=int, default=None, help="override the step limit (default 4 (H + W))")
+    parser.add_argument("--v2-marking", choices=("open", "closed"), default=None,
+                        help="dynamic maze V2 image: open gate = 2 (paper, default) or closed gate = 2 (LCI)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -58,6 +60,10 @@ def run(args: argparse.Namespace) -> int:
         raise TransnetError(f"--envs and --per-env must be >= 1, got {args.envs} and {args.per_env}")
     if args.workers < 1:
         raise TransnetError(f"--workers must be >= 1, got {args.workers}")
+    if args.exact_expert and args.split == "eval":
+        raise TransnetError("--exact-expert applies to --split train; evaluation picks its expert (evaluate --exact-expert)")
+    if args.v2_marking is not None and spec.generator != "dynmaze":
+        raise TransnetError(f"--v2-marking applies to dynamic mazes only, not to domain {spec.name!r}")
     map_grid = None
     if spec.generator != "map" and args.map is not None:
         raise TransnetError(f"domain {spec.name!r} draws its own maps; --map is only for map_d / map_s")
@@ -82,11 +88,13 @@ def run(args: argparse.Namespace) -> int:
             workers=args.workers,
             exact_expert=args.exact_expert,
             progress=not args.no_progress,
+            v2_marking=args.v2_marking,
         )
         format.write_dataset(out, ds)
         print(f"{out}: {ds.num_trajectories} trajectories on {ds.num_envs} environments")
     else:
-        sc = build.build_scenarios(spec, args.envs, args.per_env, args.seed, map_grid=map_grid)
+        sc = build.build_scenarios(spec, args.envs, args.per_env, args.seed, map_grid=map_grid,
+                                   v2_marking=args.v2_marking)
         format.write_scenarios(out, sc)
         print(f"{out}: {sc.num_scenarios} scenarios on {len(sc.maps)} environments")
     return 0
