@@ -173,3 +173,17 @@ def test_authors_hdf5_reader():
     np.testing.assert_array_equal(sc.scen_start, ds.traj_start)
     np.testing.assert_allclose(sc.scen_b0.sum(axis=(1, 2)), 1.0, rtol=1e-6)
     assert sc.meta["K"] == 30 and sc.meta["domain"] == "grid10_d"
+
+
+def test_train_and_eval_draws_are_independent_streams():
+    spec = get_domain("grid10_d")
+    sc = build_scenarios(spec, 5, 2, seed=9)
+    ds = build_dataset(spec, 5, 2, seed=9, progress=False)
+    assert not any(np.array_equal(a, b) for a in sc.maps for b in ds.maps)
+    again = build_scenarios(spec, 5, 2, seed=9)
+    for k, v in sc.arrays().items():
+        np.testing.assert_array_equal(v, getattr(again, k), err_msg=k)
+    # a scenario set's first environments do not depend on how many are drawn
+    more = build_scenarios(spec, 8, 2, seed=9)
+    np.testing.assert_array_equal(more.maps[:5], sc.maps)
+    np.testing.assert_array_equal(more.scen_seed[:10], sc.scen_seed)

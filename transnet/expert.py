@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from transnet.domains.pomdp import NUM_ACTIONS, STAY, blocked_moves, neighbour_bits, obs_likelihood, predict, slip_matrix
+from transnet.domains.pomdp import NUM_ACTIONS, STAY, blocked_moves, neighbour_bits, obs_likelihood, predict
 
 GAMMA = 0.99
 # QN's rewards [QN params]: per step, collision, transition into the goal
@@ -90,8 +90,12 @@ def step_targets(grids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def slip_matrices(p_move: np.ndarray) -> np.ndarray:
-    """(N,) p_move -> (N, A, 5) probability of each executed direction."""
-    return np.stack([slip_matrix(float(p)) for p in np.atleast_1d(p_move)])
+    """(N,) p_move -> (N, A, 5) probability of each executed direction (``slip_matrix`` per episode)."""
+    p = np.atleast_1d(np.asarray(p_move, dtype=np.float64))
+    if np.any((p < 0.0) | (p > 1.0)):
+        raise ValueError(f"p_move must be in [0, 1], got {p[(p < 0.0) | (p > 1.0)][0]}")
+    eye = np.eye(NUM_ACTIONS, dtype=bool)
+    return np.where(eye, p[:, None, None], ((1.0 - p) / 4.0)[:, None, None])
 
 
 def lci_reward(grids: np.ndarray, goals: np.ndarray, blocked: np.ndarray) -> np.ndarray:
