@@ -187,3 +187,17 @@ def test_train_and_eval_draws_are_independent_streams():
     more = build_scenarios(spec, 8, 2, seed=9)
     np.testing.assert_array_equal(more.maps[:5], sc.maps)
     np.testing.assert_array_equal(more.scen_seed[:10], sc.scen_seed)
+
+
+@pytest.mark.shared
+def test_authors_hdf5_converter(tmp_path):
+    if not QN_TEST.is_file():
+        pytest.skip(f"authors' test set not found at {QN_TEST} (../shared is absent)")
+    from transnet.data.qmdpnet_hdf5 import main as convert
+
+    assert convert(["scenarios", str(QN_TEST), str(tmp_path / "s.npz")]) == 0
+    assert convert(["dataset", str(QN_TEST), str(tmp_path / "d.npz")]) == 0
+    assert read_scenarios(tmp_path / "s.npz").num_scenarios == 500
+    assert read_dataset(tmp_path / "d.npz").num_trajectories == 500
+    assert convert(["dataset", str(tmp_path / "missing.hdf5"), str(tmp_path / "e.npz")]) == 2
+    assert not (tmp_path / "e.npz").exists()

@@ -135,3 +135,31 @@ def read_qmdpnet_scenarios(
         scen_b0=bs[:n].reshape(-1, H, W).astype(np.float32),
         scen_seed=np.array([derive_seed(seed, 4, i) for i in range(n)], dtype=np.uint64),
     )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m transnet.data.qmdpnet_hdf5 {dataset,scenarios} IN.hdf5 OUT.npz [--params params.json]``."""
+    import argparse
+    import sys
+
+    from transnet.data.format import write_dataset, write_scenarios
+
+    p = argparse.ArgumentParser(prog="python -m transnet.data.qmdpnet_hdf5", description=main.__doc__)
+    p.add_argument("kind", choices=("dataset", "scenarios"))
+    p.add_argument("hdf5")
+    p.add_argument("out")
+    p.add_argument("--params", default=None, help="the authors' params.json (default: grid10 values)")
+    args = p.parse_args(argv)
+    try:
+        if args.kind == "dataset":
+            write_dataset(args.out, read_qmdpnet_dataset(args.hdf5, args.params))
+        else:
+            write_scenarios(args.out, read_qmdpnet_scenarios(args.hdf5, args.params))
+    except TransnetError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
