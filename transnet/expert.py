@@ -7,8 +7,9 @@ Two experts behind one switch (SPEC Q9):
   in-place (Gauss-Seidel) value iteration from V = 0 with a floor at 0 for (d+1)·max(H, W) sweeps (γ = 0.99);
   Q(s, a) = R + Σ T V (no γ); the binomial observation likelihood C(4, k) p^k (1-p)^(4-k).
 * ``exact_expert`` = QN's expert [QN grid.py, utils/qmdp.py]: -0.1 per step, -10 for a collision, +20 for the
-  transition into the goal, the goal absorbing with reward 0, Jacobi value iteration to convergence with
-  γ = 0.99, Q = Σ T (R + γ V), the exact likelihood.
+  transition into the goal, the goal absorbing with reward 0 (in the belief filter too, as in QN's model),
+  value iteration to convergence with γ = 0.99, Q = Σ T (R + γ V) rounded to float32 as QN stores it, the
+  exact likelihood. On the authors' 500 test scenarios it reproduces their recorded expert actions exactly.
 
 Both use the environment's slip model for T, exact Bayes belief updates (keeping the prediction when the
 posterior vanishes) and argmax with ties to the lowest action index.
@@ -20,7 +21,8 @@ action a, ``reward`` (N, S, A), ``valid`` (N, S) = states whose value is updated
 
 Speed: in-place row-major Gauss-Seidel over a 4-neighbour stencil equals updating the anti-diagonals
 r + c = const in increasing order (a cell reads new values from N and W, old ones from S and E either way),
-so each anti-diagonal is one vectorised update across all episodes.
+so each anti-diagonal is one vectorised update across all episodes; successive sweeps are pipelined (see
+``gauss_seidel_vi``), bit-identical to the plain loop.
 """
 
 from __future__ import annotations
