@@ -137,6 +137,26 @@ def test_value_iteration_matches_plain_autograd(num_classes, k):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.parametrize("num_classes", [1, 16])
+def test_value_iteration_ties_go_to_the_first_maximal_action(num_classes):
+    # actions 1 and 3 get the same reward and kernel: every cell has a tie; the gradient takes action 1
+    g = torch.Generator().manual_seed(num_classes)
+    reward = torch.randn(2, 5, 5, 5, generator=g, dtype=torch.float64)
+    reward[:, 3] = reward[:, 1] + 1.0  # make the tied pair the maximum almost everywhere
+    reward[:, 1] += 1.0
+    reward.requires_grad_()
+    table = torch.softmax(torch.randn(num_classes, 5, 9, generator=g, dtype=torch.float64), -1)
+    table[:, 3] = table[:, 1]
+    table.requires_grad_()
+    classes = class_map(random_maps(2, 5, 5, seed=1), 1) if num_classes > 1 else torch.zeros(2, 5, 5, dtype=torch.long)
+    fast = value_iteration(reward, table, classes, 6)
+    plain = value_iteration_reference(reward, table, classes, 6)
+    upstream = torch.randn(fast.shape, generator=g, dtype=torch.float64)
+    for a, b in zip(torch.autograd.grad(fast, (reward, table), upstream),
+                    torch.autograd.grad(plain, (reward, table), upstream)):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
 def test_value_iteration_gradcheck():
     g = torch.Generator().manual_seed(0)
     reward = torch.randn(2, 5, 4, 3, generator=g, dtype=torch.float64, requires_grad=True)

@@ -9,7 +9,8 @@ nothing here depends on the number of classes.
 
 Speed notes (exact in every case):
 * f_R and f_Z run as one im2col gather + GEMMs rather than ``conv2d`` (PyTorch's CPU conv is slow at
-  these sizes: a 2->150 3x3 conv on 100x10x10 costs ~14 ms forward+backward, the GEMM ~4 ms).
+  these sizes: a 2->150 3x3 conv on 100x10x10 costs ~14 ms forward+backward, the GEMM ~5 ms), and only
+  on the distinct 3x3 input patches of the batch (``patches.distinct_rows``; ~10x fewer on 10x10 grids).
 * f_Z's two convolutions have no nonlinearity between them, so they are applied as the single 3x3
   convolution W1 @ W0 (bias W1 @ b0 + b1): the same function of the same parameters, 9x17 instead of
   9x150 + 150x17 multiply-adds per cell.
@@ -29,7 +30,8 @@ from torch import nn
 
 from transnet.errors import TransnetError
 from transnet.models.config import ModelConfig
-from transnet.models.transition import TransitionModel, neighbourhoods, predict
+from transnet.models.patches import distinct_rows, patch_columns
+from transnet.models.transition import TransitionModel, predict
 from transnet.models.value_iteration import value_iteration
 
 
@@ -84,35 +86,33 @@ def _init_layer(layer: nn.Module, generator: torch.Generator | None) -> None:
 
 
 class RewardModel(nn.Module):
-    """f_R: 3x3 conv (in -> hidden) + ReLU, 1x1 conv (hidden -> A). cols (B*P, in*9) -> R (B, A, H, W)."""
+    """f_R: 3x3 conv (in -> hidden) + ReLU, 1x1 conv (hidden -> A), one patch per row: cols (N, in*9) -> (N, A)."""
 
     def __init__(self, in_channels: int, hidden: int, num_actions: int):
         super().__init__()
         self.conv0 = nn.Conv2d(in_channels, hidden, 3, padding=1)
         self.conv1 = nn.Conv2d(hidden, num_actions, 1)
 
-    def forward(self, cols: torch.Tensor, batch: int, height: int, width: int) -> torch.Tensor:
+    def forward(self, cols: torch.Tensor) -> torch.Tensor:
         hidden = torch.addmm(self.conv0.bias, cols, self.conv0.weight.view(self.conv0.out_channels, -1).t()).relu()
-        r = torch.addmm(self.conv1.bias, hidden, self.conv1.weight.view(self.conv1.out_channels, -1).t())
-        return r.view(batch, height * width, -1).transpose(1, 2).reshape(batch, -1, height, width)
+        return torch.addmm(self.conv1.bias, hidden, self.conv1.weight.view(self.conv1.out_channels, -1).t())
 
 
 class ObservationModel(nn.Module):
     """f_Z: 3x3 conv (in -> hidden), linear; 1x1 conv (hidden -> O), sigmoid; normalised over O (+1e-8).
-    cols (B*P, in*9) -> Z (B, O, H, W)."""
+    One patch per row: cols (N, in*9) -> (N, O)."""
 
     def __init__(self, in_channels: int, hidden: int, num_obs: int):
         super().__init__()
         self.conv0 = nn.Conv2d(in_channels, hidden, 3, padding=1)
         self.conv1 = nn.Conv2d(hidden, num_obs, 1)
 
-    def forward(self, cols: torch.Tensor, batch: int, height: int, width: int) -> torch.Tensor:
+    def forward(self, cols: torch.Tensor) -> torch.Tensor:
         w1 = self.conv1.weight.view(self.conv1.out_channels, -1)  # (O, hidden)
         weight = w1 @ self.conv0.weight.view(self.conv0.out_channels, -1)  # composed (O, in*9), see module doc
         bias = torch.addmv(self.conv1.bias, w1, self.conv0.bias)
-        z = torch.sigmoid(torch.addmm(bias, cols, weight.t()))  # (B*P, O)
-        z = z / (z.sum(dim=1, keepdim=True) + 1e-8)
-        return z.view(batch, height * width, -1).transpose(1, 2).reshape(batch, -1, height, width)
+        z = torch.sigmoid(torch.addmm(bias, cols, weight.t()))  # (N, O)
+        return z / (z.sum(dim=1, keepdim=True) + 1e-8)
 
 
 class ObservationWeights(nn.Module):
@@ -170,10 +170,13 @@ class PlannerFilterNet(nn.Module):
         batch, height, width = image.shape
         k = self.cfg.k_for(height, width) if k is None else int(k)
         x = torch.cat([self._image_channels(image), goal.unsqueeze(1)], dim=1)  # (B, ch+1, H, W)
-        # im2col shared by f_R and f_Z: row (b, p), column (channel, tap)
-        cols = neighbourhoods(x).permute(0, 3, 1, 2).reshape(batch * height * width, -1)
-        reward = self.f_r(cols, batch, height, width)
-        z = self.f_z(cols[:, :9 * self.cfg.image_channels], batch, height, width)
+        # f_R and f_Z are per-patch functions: run them once per distinct [image, goal] patch (exact)
+        cols, inverse = distinct_rows(x, patch_columns(x))  # (U, (ch+1)*9), (B*H*W,) or None
+        rows = torch.cat([self.f_r(cols), self.f_z(cols[:, :9 * self.cfg.image_channels])], dim=1)  # (U, A+O)
+        if inverse is not None:
+            rows = rows.index_select(0, inverse)
+        rows = rows.view(batch, height * width, -1).transpose(1, 2).reshape(batch, -1, height, width)
+        reward, z = rows[:, :self.cfg.num_actions], rows[:, self.cfg.num_actions:].contiguous()
         classes = self.transition.classes(image)
         q = value_iteration(reward, self.transition.planner_table(), classes, k)
         return PlanContext(q=q.contiguous(), z=z, classes=classes,

@@ -53,6 +53,25 @@ def _bellman(neigh: torch.Tensor, reward: torch.Tensor, flat: torch.Tensor, cell
     return out
 
 
+def _iterate(reward, flat, kernels, cells, batch, neigh_idx, k, keep):
+    """Run the K iterations. reward (A, X). Returns Q_K (A, X) and, if ``keep``, the values V_0..V_{K-1}
+    (K, P+1, B) (row P: zeros for out-of-grid taps) and Q_1..Q_{K-1} (K-1, A, X) for the backward."""
+    num_actions, x = reward.shape
+    values = reward.new_zeros(k if keep else 2, cells + 1, batch)
+    qs = reward.new_empty(k - 1 if keep else 1, num_actions, x)
+    q_out = reward.new_empty(num_actions, x)
+    for it in range(1, k + 1):
+        out = q_out if it == k else qs[it - 1 if keep else 0]
+        if it == 1:  # V_0 = 0, so Q_1 = R
+            out.copy_(reward)
+        else:
+            neigh = values[it - 1 if keep else (it - 1) % 2].index_select(0, neigh_idx).view(9, x)
+            _bellman(neigh, reward, flat, kernels, out)
+        if it < k:
+            torch.amax(out.view(num_actions, cells, batch), dim=0, out=values[it if keep else it % 2, :cells])
+    return q_out, values, qs
+
+
 class _ValueIteration(torch.autograd.Function):
     @staticmethod
     def forward(ctx, reward, table, classes, height, width, k):
@@ -65,72 +84,99 @@ class _ValueIteration(torch.autograd.Function):
         kernels = None if num_classes == 1 else _cell_kernels(flat, classes.reshape(-1), num_actions)
         neigh_idx = neighbour_index(height, width, reward.device).view(-1)
         keep = any(ctx.needs_input_grad[:2])
-        # values V_0..V_{K-1} (+ a zero row for out-of-grid taps); Q_1..Q_{K-1} only if backward needs them
-        values = reward.new_zeros(k if keep else 2, cells + 1, batch)
-        qs = reward.new_empty(max(k - 1, 0) if keep else 1, num_actions, x)
-        q_out = reward.new_empty(num_actions, x)
-        for it in range(1, k + 1):
-            prev = values[it - 1 if keep else (it - 1) % 2]
-            if it == 1:  # V_0 = 0, so Q_1 = R
-                out = q_out if k == 1 else qs[0 if keep else 0]
-                out.copy_(reward)
-            else:
-                neigh = prev.index_select(0, neigh_idx).view(9, x)
-                out = q_out if it == k else qs[it - 1 if keep else 0]
-                _bellman(neigh, reward, flat, kernels, out)
-            if it < k:
-                torch.amax(out.view(num_actions, cells, batch), dim=0, out=values[it if keep else it % 2, :cells])
+        q_out, values, qs = _iterate(reward, flat, kernels, cells, batch, neigh_idx, k, keep)
         if keep:
-            ctx.save_for_backward(flat, classes, values, qs, kernels if kernels is not None else flat.new_empty(0))
+            ctx.save_for_backward(reward, classes)  # inputs; the intermediates below are ours to keep
+            ctx.flat, ctx.values, ctx.qs, ctx.kernels = flat, values, qs, kernels
             ctx.dims = (num_actions, num_classes, cells, batch, height, width, k)
+            ctx.consumed = False  # the backward overwrites qs; a second backward recomputes them
         return q_out.view(num_actions, cells, batch)
 
     @staticmethod
     def backward(ctx, grad_q):
-        flat, classes, values, qs, kernels = ctx.saved_tensors
+        reward, classes = ctx.saved_tensors
+        flat, values, qs, kernels = ctx.flat, ctx.values, ctx.qs, ctx.kernels
         num_actions, num_classes, cells, batch, height, width, k = ctx.dims
         x = cells * batch
+        device = grad_q.device
         classes = classes.reshape(-1)
         grad_q = grad_q.reshape(num_actions, x)
-        neigh_idx = neighbour_index(height, width, grad_q.device).view(-1)
-        fold_idx = _fold_index(height, width, grad_q.device)
-
         grad_reward = grad_q.clone()
-        grad_flat = torch.zeros_like(flat)  # (9, C*A)
-        taps = grad_q.new_zeros(9 * cells + 1, batch)  # tap buffer for the fold; last row stays 0
-
-        def fold():
-            return taps.index_select(0, fold_idx).view(9, cells, batch).sum(0).view(x)
-
+        grad_flat = torch.zeros_like(flat)  # (9, C*A) gradient of the table, column c*A + a
         if k == 1:  # Q_1 = R: no kernel involved
             return grad_reward.view(num_actions, cells, batch), grad_flat.new_zeros(num_classes, num_actions, 9), \
                 None, None, None, None
+        neigh_idx = neighbour_index(height, width, device).view(-1)
+        fold_idx = _fold_index(height, width, device)
+        taps = grad_q.new_zeros(9 * cells + 1, batch)  # dL/d(neighbourhood taps); the last row stays 0
+        tap_view = taps[:9 * cells].view(9, x)
 
-        # step K: the incoming gradient is dense over actions
-        neigh = values[k - 1].index_select(0, neigh_idx).view(9, x)
-        if num_classes == 1:
-            grad_flat += neigh @ grad_q.t()
-            torch.mm(flat, grad_q, out=taps[:9 * cells].view(9, x))
+        def neighbourhood(it):
+            return values[it].index_select(0, neigh_idx).view(9, x)
+
+        # The maximal action of every cell at iterations 1..K-1 (first index on ties, like torch.max(dim)).
+        # The saved Q_k are overwritten by the indicator [Q_k == V_k]; a second backward recomputes them.
+        if ctx.consumed:
+            qs = _iterate(reward.reshape(num_actions, x), flat, kernels, cells, batch, neigh_idx, k, True)[2]
+        ctx.consumed = True
+        hit = torch.ge(qs, values[1:k, :cells].reshape(k - 1, 1, x), out=qs)  # (K-1, A, X), 1.0 where maximal
+        if bool((hit.view(k - 1, -1).sum(1) == x).all()):  # no ties: hit is one-hot (row sums exact below 2^24)
+            weights = torch.arange(num_actions, device=device, dtype=hit.dtype).view(1, 1, -1)
+            best = torch.matmul(weights, hit).view(k - 1, x).long()
         else:
-            rows = classes.view(1, x) * num_actions + torch.arange(num_actions, device=classes.device).view(-1, 1)
-            grad_flat.index_add_(1, rows.view(-1), (neigh.unsqueeze(1) * grad_q.unsqueeze(0)).view(9, -1))
-            torch.sum(kernels * grad_q.unsqueeze(0), dim=1, out=taps[:9 * cells].view(9, x))
-        grad_v = fold()  # dL/dV_{K-1}
+            weights = torch.arange(num_actions, 0, -1, device=device, dtype=hit.dtype).view(1, -1, 1)
+            best = num_actions - (hit * weights).amax(1).long()
+        rows = classes.view(1, x) * num_actions + best  # (K-1, X): table column in use at (iteration, cell)
+        # cells whose maximal action differs from the iteration below (rare once the values settle)
+        changed = (best[1:] != best[:-1]).nonzero()  # (E, 2): (it - 2, cell) for it = 2..K-1, sorted by it
+        counts = torch.bincount(changed[:, 0], minlength=k - 2).tolist() if k > 2 else []
+        change_cells = dict(zip(range(2, k), changed[:, 1].split(counts)))
 
-        # steps K-1 .. 1: only the (first) maximal action of each cell passes the gradient on
-        wts = torch.arange(num_actions, 0, -1, device=qs.device, dtype=torch.uint8).view(1, -1, 1)
-        hit = qs == values[1:k, :cells].reshape(k - 1, 1, x)
-        best = num_actions - (hit.to(torch.uint8) * wts).amax(1).long()  # (K-1, X) first argmax of Q_1..Q_{K-1}
-        best_rows = classes.view(1, x) * num_actions + best  # column of the flat table for that action
-        for it in range(k - 1, 0, -1):
-            grad_reward.scatter_add_(0, best[it - 1].view(1, x), grad_v.view(1, x))
-            if it == 1:  # V_0 = 0: no kernel gradient and nothing further back
-                break
-            rows = best_rows[it - 1]
-            neigh = values[it - 1].index_select(0, neigh_idx).view(9, x)
-            grad_flat.index_add_(1, rows, neigh * grad_v)
-            torch.mul(flat.index_select(1, rows), grad_v, out=taps[:9 * cells].view(9, x))
-            grad_v = fold()
+        grad_v = grad_q.new_empty(k - 1, x)  # dL/dV_1 .. dL/dV_{K-1}
+
+        def fold(into):  # transpose of the neighbourhood gather: each cell collects its 9 taps
+            torch.sum(taps.index_select(0, fold_idx).view(9, cells, batch), dim=0, out=into.view(cells, batch))
+
+        # step K: the incoming gradient is dense over the actions
+        neigh = neighbourhood(k - 1)
+        if num_classes == 1:
+            grad_flat.addmm_(neigh, grad_q.t())
+            torch.mm(flat, grad_q, out=tap_view)
+        else:
+            all_rows = classes.view(1, x) * num_actions + torch.arange(num_actions, device=device).view(-1, 1)
+            grad_flat.index_add_(1, all_rows.view(-1), (neigh.unsqueeze(1) * grad_q.unsqueeze(0)).view(9, -1))
+            torch.sum(kernels * grad_q.unsqueeze(0), dim=1, out=tap_view)
+        fold(grad_v[k - 2])
+
+        # Steps K-1 .. 2: dQ_k = onehot(best_k) * dV_k, so dV_{k-1} = fold(K_{row_k} * dV_k), and the table gets
+        # W_k = N_{k-1} * dV_k in column row_k. By summation by parts, sum_k e(row_k) W_k =
+        # e(row_2) S_2 + sum over changes (e(row_k) - e(row_{k-1})) S_k, with suffix sums S_k = sum_{j >= k} W_j:
+        # one running sum, plus a few columns where a cell's maximal action changes.
+        run = grad_q.new_zeros(9, x)  # S_k
+        snapshots = []  # S_k at the cells that change at k, for k = K-1 .. 3
+        kern = None  # (9, X): kernel of each cell's maximal action at the current iteration
+        for it in range(k - 1, 1, -1):
+            if kern is None:
+                kern = flat.index_select(1, rows[it - 1])
+            elif change_cells[it + 1].numel():
+                up = change_cells[it + 1]
+                kern.index_copy_(1, up, flat.index_select(1, rows[it - 1].index_select(0, up)))
+            run.addcmul_(neighbourhood(it - 1), grad_v[it - 1])
+            if it >= 3 and change_cells[it].numel():
+                snapshots.append(run.index_select(1, change_cells[it]))
+            torch.mul(kern, grad_v[it - 1], out=tap_view)
+            fold(grad_v[it - 2])
+
+        grad_reward.scatter_add_(0, best, grad_v)  # dQ_k = onehot(best_k) * dV_k summed over k = 1..K-1
+        if k > 2:
+            grad_flat.index_add_(1, rows[1], run)
+        if snapshots:  # changes at k = 3..K-1, in the loop's order (descending k)
+            late = changed[:, 0] >= 1  # k >= 3
+            order = torch.argsort(-changed[late, 0], stable=True)  # descending k, cells ascending within k
+            at, cell = changed[late][order, 0] + 2, changed[late][order, 1]
+            idx = torch.cat([rows[at - 1, cell], rows[at - 2, cell]])
+            val = torch.cat(snapshots, dim=1)
+            grad_flat.index_add_(1, idx, torch.cat([val, -val], dim=1))
 
         grad_table = grad_flat.view(9, num_classes, num_actions).permute(1, 2, 0)
         return grad_reward.view(num_actions, cells, batch), grad_table, None, None, None, None

@@ -1,0 +1,156 @@
+"""Training-step speed of QMDP-Net, TransNet and a paper-literal conv-then-mask TransNet (reference).
+
+    python benchmarks/bench_models.py [--threads 1 2] [--steps 30] [--device cpu]
+
+One step = forward over a BPTT block + cross-entropy + backward + ``torch.optim.RMSprop`` step, at
+batch 100, BPTT 4, K = 30 on 10x10 grids (SPEC §5). The reference is TransNet as the paper describes
+its implementation [P §3.2]: every cell convolved with all A*|C| kernels (``conv2d``), then masked
+with the class one-hot and summed, with PyTorch's autograd; f_R and f_Z as ``conv2d`` layers. It uses
+our TransNet's weights, and the script checks that it computes the same logits.
+
+Goals (issue "Networks"): QMDP-Net <= 12 ms/step on one thread; TransNet <= 1.3x QMDP-Net;
+TransNet >= 5x faster than conv-then-mask. Figures depend on the machine and its load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+
+from transnet.models import ModelConfig, build_model
+from transnet.models.transition import class_map
+
+BATCH, STEPS, K, SIZE = 100, 4, 30, 10
+
+
+class ConvThenMaskTransNet(torch.nn.Module):
+    """The paper's compromise [P §3.2], written plainly with conv2d and autograd (benchmark reference)."""
+
+    def __init__(self, net):
+        super().__init__()
+        self.net = net  # parameters are shared with our TransNet
+
+    def forward(self, image, goal, b0, isstart, actions, obs, belief):
+        net = self.net
+        cfg = net.cfg
+        A, C = cfg.num_actions, cfg.num_classes
+        batch, height, width = image.shape
+        x = torch.stack([image, goal], 1)
+        r = F.conv2d(F.relu(F.conv2d(x, net.f_r.conv0.weight, net.f_r.conv0.bias, padding=1)),
+                     net.f_r.conv1.weight, net.f_r.conv1.bias)  # (B, A, H, W)
+        onehot = F.one_hot(class_map(image, cfg.max_feature), C).permute(0, 3, 1, 2).to(image.dtype)  # (B,C,H,W)
+        onehot = onehot.unsqueeze(1)  # (B, 1, C, H, W)
+
+        def kernels(logits):  # (9, A*C) -> conv weight (A*C, 1, 3, 3), channel a*C + c
+            return torch.softmax(logits, 0).t().reshape(A * C, 1, 3, 3)
+
+        def conv_mask(v, weight):  # (B, H, W) -> (B, A, H, W): all A*C channels, then the class mask
+            allq = F.conv2d(v.unsqueeze(1), weight, padding=1).view(batch, A, C, height, width)
+            return (allq * onehot).sum(2)
+
+        wp = kernels(net.transition.planner_logits)
+        v = torch.zeros_like(image)
+        for _ in range(K):
+            q = conv_mask(v, wp) + r
+            v = q.max(1).values
+        z = torch.sigmoid(F.conv2d(F.conv2d(image.unsqueeze(1), net.f_z.conv0.weight, net.f_z.conv0.bias, padding=1),
+                                   net.f_z.conv1.weight, net.f_z.conv1.bias))
+        z = z / (z.sum(1, keepdim=True) + 1e-8)
+        wf = kernels(net.transition.filter_logits)
+        b = torch.where(isstart.bool().view(-1, 1, 1), b0, belief.detach())
+        logits = []
+        for t in range(actions.shape[1]):
+            pred = (conv_mask(b, wf) * F.one_hot(actions[:, t], A).to(b.dtype).view(batch, A, 1, 1)).sum(1)
+            z_o = (z * net.f_o(obs[:, t]).view(batch, -1, 1, 1)).sum(1)
+            b = pred * z_o
+            b = b / (b.sum((1, 2), keepdim=True) + 1e-8)
+            logits.append(net.f_pi((q * b.unsqueeze(1)).sum((2, 3))))
+        return torch.stack(logits, 1), b.detach()
+
+
+def make_batch(device, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    maps = (torch.rand(BATCH, SIZE, SIZE, generator=g) < 0.25).float()
+    maps[:, 0, :] = maps[:, -1, :] = maps[:, :, 0] = maps[:, :, -1] = 1
+    goal = torch.zeros(BATCH, SIZE * SIZE)
+    goal[torch.arange(BATCH), torch.randint(0, SIZE * SIZE, (BATCH,), generator=g)] = 1
+    b0 = torch.rand(BATCH, SIZE, SIZE, generator=g) * (1 - maps)
+    b0 = b0 / b0.sum((1, 2), keepdim=True)
+    actions = torch.randint(0, 5, (BATCH, STEPS), generator=g)
+    obs = torch.randint(0, 2, (BATCH, STEPS, 4), generator=g).float()
+    labels = torch.randint(0, 5, (BATCH, STEPS), generator=g)
+    isstart = (torch.rand(BATCH, generator=g) < 0.3).float()
+    tensors = (maps, goal.view(BATCH, SIZE, SIZE), b0, isstart, actions, obs, b0.clone(), labels)
+    return [t.to(device) for t in tensors]
+
+
+def time_training(model, batch, steps, device) -> tuple[list[float], list[float]]:
+    """Wall-clock and process CPU ms of each timed step (CPU time is less sensitive to a busy machine)."""
+    *inputs, labels = batch
+    opt = torch.optim.RMSprop(model.parameters(), lr=1e-3, alpha=0.9, eps=1e-10)
+    times, cpu = [], []
+    for i in range(steps + 3):  # 3 warm-up steps
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        t0, c0 = time.perf_counter(), time.process_time()
+        logits, belief = model(*inputs)
+        loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        if i >= 3:
+            times.append((time.perf_counter() - t0) * 1e3)
+            cpu.append((time.process_time() - c0) * 1e3)
+        inputs[-1] = belief  # carry the belief, as training does
+    return times, cpu
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--steps", type=int, default=30, help="timed steps per model (after 3 warm-up steps)")
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    batch = make_batch(device)
+
+    # the reference computes the same function as our TransNet (checked once, in float64)
+    tn64 = build_model(ModelConfig(kind="transnet"), seed=1).double().to(device)
+    b64 = [t.double() if t.is_floating_point() else t for t in batch[:-1]]
+    with torch.no_grad():
+        ours, ref = tn64(*b64)[0], ConvThenMaskTransNet(tn64)(*b64)[0]
+    print(f"conv-then-mask reference vs ours: max |logit difference| = {float((ours - ref).abs().max()):.2e} (float64)")
+
+    print(f"batch {BATCH}, BPTT {STEPS}, K {K}, grid {SIZE}x{SIZE}, device {device}; ms per training step: "
+          f"wall median [min, max] over {args.steps} steps, and median process CPU ms")
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        models = {
+            "qmdpnet": build_model(ModelConfig(kind="qmdpnet"), seed=0).to(device),
+            "transnet": build_model(ModelConfig(kind="transnet"), seed=0).to(device),
+        }
+        models["conv-then-mask"] = ConvThenMaskTransNet(build_model(ModelConfig(kind="transnet"), seed=0)).to(device)
+        medians = {}
+        for name, model in models.items():
+            times, cpu = time_training(model, batch, args.steps, device)
+            medians[name] = statistics.median(times)
+            print(f"  threads {threads}  {name:15s} {medians[name]:7.2f}  [{min(times):.2f}, {max(times):.2f}]"
+                  f"   cpu {statistics.median(cpu):7.2f}")
+        q, t, c = medians["qmdpnet"], medians["transnet"], medians["conv-then-mask"]
+        print(f"  threads {threads}  TransNet / QMDP-Net = {t / q:.2f} (goal <= 1.3); "
+              f"conv-then-mask / TransNet = {c / t:.1f} (goal >= 5)"
+              + (f"; QMDP-Net {q:.1f} ms (goal <= 12)" if threads == 1 else ""))
+
+
+if __name__ == "__main__":
+    main()
