@@ -1,0 +1,216 @@
+# Plumbing shared by every rule: config validation, path patterns, wildcard constraints, target lists.
+# Every path of a run lives under results/{run}/ (run = config["run"]), so configs never collide:
+#   maps/{map}/grid.npz                                   ingested realistic maps
+#   data/{domain}/train_n{ntraj}_s{seed}.npz              expert training sets (ntraj = envs x per_env)
+#   scenarios/{scen}.npz                                  evaluation sets: a domain, or {map}_{d|s}
+#   models/{domain}/{model}/n{ntraj}/s{seed}/best.pt      trained networks (+ snapshots/, log.csv)
+#   eval/{scen}/expert/summary.csv                        Expert rows
+#   eval/{scen}/{domain}/{model}/n{ntraj}/s{seed}/{ckpt}/summary.csv   networks (ckpt: best | epoch_NNNN)
+#   tables/results.csv, tables/table{1,2,3}_*.tex, tables/comparison.{csv,md,tex}
+# logs/ and benchmarks/ under results/{run}/ mirror these paths.
+
+import os
+from pathlib import Path
+
+from snakemake.exceptions import WorkflowError
+from snakemake.utils import validate
+
+validate(config, schema="../schemas/config.schema.yaml")
+
+RUN = config["run"]
+RESULTS = f"results/{RUN}"
+LOGS = f"results/{RUN}/logs"
+BENCH = f"results/{RUN}/benchmarks"
+REPO = Path(workflow.basedir)  # the repository root (where the Snakefile is)
+
+
+def repo_path(*parts):
+    """A file of the repository, relative to the working directory (which `--directory` may move)."""
+    return os.path.relpath(REPO.joinpath(*parts))
+
+
+MODELS = ["qmdpnet", "transnet"]
+DOMAINS = ["grid10_d", "grid10_s", "maze9_s", "dynmaze_v1", "dynmaze_v2"]
+VARIANTS = ["d", "s"]
+MAPS = config["table3"]["maps"]
+SEEDS = config["seeds"]
+PER_ENV = config["per_env"]
+TABLES = config["tables"]
+
+
+def _check_config():
+    """Cross-key checks the JSON schema cannot express; one line naming the key."""
+    train = config["train"]
+    for domain in DOMAINS:
+        for model in MODELS:
+            epoch = snapshot_epoch(domain, model)
+            if epoch % train["snapshot_every"] or epoch > train["max_epochs"]:
+                raise WorkflowError(
+                    f"config train.snapshot_epoch for {domain}/{model} = {epoch}: expected a multiple of "
+                    f"train.snapshot_every ({train['snapshot_every']}) and <= train.max_epochs ({train['max_epochs']})"
+                )
+    if config["eval"]["seed"] in SEEDS:
+        raise WorkflowError(f"config eval.seed = {config['eval']['seed']} is also a training seed; evaluation sets need another seed")
+
+
+def snapshot_epoch(domain, model):
+    by_domain = config["train"]["snapshot_epoch_by_domain"].get(domain, {})
+    return by_domain.get(model, config["train"]["snapshot_epoch"][model])
+
+
+_check_config()
+
+# `python -m transnet` must work from any working directory (snakemake --directory), installed or not.
+os.environ.update(PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
+
+
+wildcard_constraints:
+    domain="|".join(DOMAINS),
+    model="|".join(MODELS),
+    ntraj=r"\d+",
+    seed=r"\d+",
+    ckpt=r"best|epoch_\d{4}",
+    map="|".join(MAPS),
+    variant="d|s",
+    scen="|".join(DOMAINS + [f"{m}_{v}" for m in MAPS for v in VARIANTS]),
+
+
+# ---------------------------------------------------------------------------------------------------
+# Which data and model feed which cell
+
+def ntraj_of(envs):
+    return envs * PER_ENV
+
+
+def train_data_domain(domain):
+    """Domain whose expert dataset trains `domain`'s networks: V1 learns from the static maze (SPEC §3)."""
+    return "maze9_s" if domain == "dynmaze_v1" else domain
+
+
+def model_domain(domain):
+    """Domain whose trained networks are evaluated on `domain` (V1 may reuse the maze models, SPEC Q3)."""
+    if domain == "dynmaze_v1" and config["data"]["v1_training"] == "maze_model":
+        return "maze9_s"
+    return domain
+
+
+def ckpt_name(epoch):
+    return f"epoch_{epoch:04d}"
+
+
+def model_dir(domain, model, ntraj, seed):
+    return f"{RESULTS}/models/{domain}/{model}/n{ntraj}/s{seed}"
+
+
+def network_eval(scen, domain, model, ntraj, seed, ckpt):
+    return f"{RESULTS}/eval/{scen}/{domain}/{model}/n{ntraj}/s{seed}/{ckpt}/summary.csv"
+
+
+def expert_eval(scen):
+    return f"{RESULTS}/eval/{scen}/expert/summary.csv"
+
+
+def checkpoint_input(wildcards):
+    """best.pt, or the snapshots/ folder of the run when a snapshot is evaluated."""
+    d = model_dir(wildcards.domain, wildcards.model, wildcards.ntraj, wildcards.seed)
+    return f"{d}/best.pt" if wildcards.ckpt == "best" else f"{d}/snapshots"
+
+
+def checkpoint_path(wildcards, input):
+    if wildcards.ckpt == "best":
+        return input.checkpoint
+    return f"{input.checkpoint}/{wildcards.ckpt}.pt"
+
+
+def scenario_domain_args(wildcards):
+    """`generate` arguments of an evaluation set: a Table 1 domain, or a map with its D/S variant."""
+    if wildcards.scen in DOMAINS:
+        return f"--domain {wildcards.scen} --envs {config['eval']['envs']} --per-env {config['eval']['per_env']}"
+    name, variant = wildcards.scen.rsplit("_", 1)
+    return f"--domain map_{variant} --envs 1 --per-env {config['table3']['scenarios']}"
+
+
+def scenario_inputs(wildcards):
+    if wildcards.scen in DOMAINS:
+        return {}
+    name, _ = wildcards.scen.rsplit("_", 1)
+    return {"grid": f"{RESULTS}/maps/{name}/grid.npz"}
+
+
+def map_arg(wildcards, input):
+    return f"--map {input.grid}" if "grid" in input.keys() else ""
+
+
+def eval_k_arg(wildcards):
+    k = config["table3"]["k"]
+    return f"--k {k}" if (k is not None and wildcards.scen not in DOMAINS) else ""
+
+
+def eval_repeats(wildcards):
+    key = "repeats" if wildcards.ckpt == "best" else "snapshot_repeats"
+    return config["eval"][key]
+
+
+def flag(enabled, name):
+    return name if enabled else ""
+
+
+def gpu_count():
+    return 1 if config["device"] == "cuda" else 0
+
+
+# ---------------------------------------------------------------------------------------------------
+# Aggregation entries: (table, row, agent, group, seed) -> summary (+ training log)
+
+def _entry(table, row, agent, group, seed, summary, log=None):
+    text = f"table={table},domain={row},agent={agent},group={group},seed={seed},summary={summary}"
+    return text + (f",log={log}" if log else "")
+
+
+def aggregate_entries():
+    """Every (entry string, files it reads) of the tables this config regenerates."""
+    out = []
+    n_main = ntraj_of(config["table1"]["envs"])
+    if "table1" in TABLES:
+        for d in config["table1"]["domains"]:
+            out.append((_entry("table1", d, "expert", "converged", 0, expert_eval(d)), [expert_eval(d)]))
+            md = model_domain(d)
+            for model in MODELS:
+                for seed in SEEDS:
+                    log = f"{model_dir(md, model, n_main, seed)}/log.csv"
+                    best = network_eval(d, md, model, n_main, seed, "best")
+                    snap = network_eval(d, md, model, n_main, seed, ckpt_name(snapshot_epoch(d, model)))
+                    out.append((_entry("table1", d, model, "converged", seed, best, log), [best, log]))
+                    out.append((_entry("table1", d, model, "snapshot", seed, snap), [snap]))
+    if "table2" in TABLES:
+        d = config["table2"]["domain"]
+        for envs in config["table2"]["envs"]:
+            n = ntraj_of(envs)
+            for model in MODELS:
+                for seed in SEEDS:
+                    best = network_eval(d, d, model, n, seed, "best")
+                    out.append((_entry("table2", f"{d}_n{n}", model, "converged", seed, best), [best]))
+    if "table3" in TABLES:
+        for m in MAPS:
+            for v in VARIANTS:
+                md = config["table3"]["models"][v]
+                for model in MODELS:
+                    for seed in SEEDS:
+                        best = network_eval(f"{m}_{v}", md, model, n_main, seed, "best")
+                        out.append((_entry("table3", f"{m}_{v}", model, "converged", seed, best), [best]))
+    return out
+
+
+TABLE_OUTPUTS = {
+    "table1": f"{RESULTS}/tables/table1_main.tex",
+    "table2": f"{RESULTS}/tables/table2_set_size.tex",
+    "table3": f"{RESULTS}/tables/table3_realistic.tex",
+    "comparison_csv": f"{RESULTS}/tables/comparison.csv",
+    "comparison_md": f"{RESULTS}/tables/comparison.md",
+    "comparison_tex": f"{RESULTS}/tables/comparison.tex",
+}
+
+
+def all_targets():
+    """What `snakemake all` builds: the three tables and the comparison (figures.smk may add FIGURE_TARGETS)."""
+    return list(TABLE_OUTPUTS.values()) + list(globals().get("FIGURE_TARGETS", []))

@@ -1,0 +1,52 @@
+# The paper's tables: tidy CSV of every reproduced number, LaTeX tables, and the comparison.
+
+localrules:
+    all,
+    aggregate_results,
+    render_tables,
+
+
+rule aggregate_results:
+    input:
+        lambda wc: sorted({f for _, files in aggregate_entries() for f in files}),
+    output:
+        f"{RESULTS}/tables/results.csv",
+    params:
+        entries=lambda wc: " ".join(f"--entry {e}" for e, _ in aggregate_entries()),
+        epochs=config["compare"]["epochs"],
+    log:
+        f"{LOGS}/tables/aggregate.log",
+    threads: 1
+    conda:
+        "../envs/transnet.yaml"
+    shell:
+        "python -m transnet aggregate --out {output} --epochs {params.epochs} {params.entries} > {log} 2>&1"
+
+
+rule render_tables:
+    input:
+        tidy=f"{RESULTS}/tables/results.csv",
+        reference=[repo_path("paper_tables", "reference", f"{t}.csv") for t in ("table1", "table2", "table3")],
+        templates=[
+            repo_path("workflow", "templates", name)
+            for name in ("table1_main.tex.j2", "table2_set_size.tex.j2", "table3_realistic.tex.j2", "comparison.tex.j2")
+        ],
+    output:
+        **TABLE_OUTPUTS,
+    params:
+        out_dir=lambda wc, output: os.path.dirname(output.table1),
+        reference_dir=lambda wc, input: os.path.dirname(input.reference[0]),
+        templates_dir=lambda wc, input: os.path.dirname(input.templates[0]),
+        run=lambda wc: RUN,
+        tol_sr=config["compare"]["tol_sr"],
+        tol_tl=config["compare"]["tol_tl"],
+        tol_cr=config["compare"]["tol_cr"],
+    log:
+        f"{LOGS}/tables/render.log",
+    threads: 1
+    conda:
+        "../envs/transnet.yaml"
+    shell:
+        "python -m transnet render-tables --tidy {input.tidy} --out-dir {params.out_dir}"
+        " --reference-dir {params.reference_dir} --templates {params.templates_dir} --run {params.run}"
+        " --tol-sr {params.tol_sr} --tol-tl {params.tol_tl} --tol-cr {params.tol_cr} > {log} 2>&1"
