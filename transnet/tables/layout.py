@@ -1,0 +1,105 @@
+"""The structure of the paper's three tables: rows, agents, columns, labels and number formats.
+
+Everything that renders, compares or checks a table reads it from here, so the paper's layout
+is written down once. Keys are the tidy-data keys used in ``paper_tables/reference/*.csv`` and
+in the reproduced ``results.csv``:
+
+* ``table``: ``table1`` (main), ``table2`` (Grid S by training-set size), ``table3`` (realistic maps).
+* ``domain``: the row group. Table 1: a domain name (``grid10_d`` ...). Table 2:
+  ``grid10_s_n{trajectories}`` (``grid10_s_n2000`` ...). Table 3: ``{map}_{d|s}`` (``intel_lab_d`` ...).
+* ``agent``: ``expert`` | ``qmdpnet`` | ``transnet``.
+* ``column``: Table 1: ``conv_{epochs,sr,tl,cr}`` and ``snap_{time,epochs,sr,tl,cr}``;
+  Tables 2 and 3: ``sr``, ``tl``, ``cr``.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+TABLES = ("table1", "table2", "table3")
+AGENTS = ("expert", "qmdpnet", "transnet")
+
+TABLE1_COLUMNS = ("conv_epochs", "conv_sr", "conv_tl", "conv_cr",
+                  "snap_time", "snap_epochs", "snap_sr", "snap_tl", "snap_cr")
+EXPERT_COLUMNS = ("conv_sr", "conv_tl", "conv_cr")  # the paper leaves the Expert's other cells blank
+METRIC_COLUMNS = ("sr", "tl", "cr")
+
+
+@dataclass(frozen=True)
+class TableLayout:
+    name: str
+    rows: tuple[tuple[str, str], ...]  # (domain key, label) in the paper's order
+    agents: tuple[tuple[str, str], ...]  # (agent key, label as the paper prints it)
+    columns: tuple[str, ...]
+
+    def columns_for(self, agent: str) -> tuple[str, ...]:
+        if self.name == "table1" and agent == "expert":
+            return EXPERT_COLUMNS
+        return self.columns
+
+
+# The paper prints "QMDP-net" in Table 1 and "QMDP-Net" in Tables 2 and 3; we keep its spelling.
+LAYOUTS: dict[str, TableLayout] = {
+    "table1": TableLayout(
+        "table1",
+        rows=(("grid10_d", "Grid 10x10 D"), ("grid10_s", "Grid 10x10 S"), ("maze9_s", "Maze 9x9 S"),
+              ("dynmaze_v1", "Dynamic Maze V1 9x9 S"), ("dynmaze_v2", "Dynamic Maze V2 9x9 S")),
+        agents=(("expert", "Expert"), ("qmdpnet", "QMDP-net"), ("transnet", "TransNet")),
+        columns=TABLE1_COLUMNS,
+    ),
+    "table2": TableLayout(
+        "table2",
+        rows=(("grid10_s_n2000", "2000"), ("grid10_s_n10000", "10000"), ("grid10_s_n50000", "50000")),
+        agents=(("qmdpnet", "QMDP-Net"), ("transnet", "TransNet")),
+        columns=METRIC_COLUMNS,
+    ),
+    "table3": TableLayout(
+        "table3",
+        rows=(("intel_lab_d", "Intel Lab 101x99 D"), ("intel_lab_s", "Intel Lab 101x99 S"),
+              ("fr079_d", "Building 079 145x57 D"), ("fr079_s", "Building 079 145x57 S"),
+              ("hospital_d", "Hospital 193x104 D"), ("hospital_s", "Hospital 193x104 S")),
+        agents=(("qmdpnet", "QMDP-Net"), ("transnet", "TransNet")),
+        columns=METRIC_COLUMNS,
+    ),
+}
+
+# Table 3 row labels for maps the paper does not have fall back to "<map> D|S".
+_MAP_ROW = re.compile(r"^(?P<map>[a-z0-9_-]+)_(?P<variant>[ds])$")
+_SIZE_ROW = re.compile(r"^(?P<domain>[a-z0-9_]+)_n(?P<ntraj>\d+)$")
+
+
+def size_row_trajectories(domain_key: str) -> int | None:
+    """Number of training trajectories of a Table 2 row key (``grid10_s_n2000`` -> 2000)."""
+    m = _SIZE_ROW.match(domain_key)
+    return int(m["ntraj"]) if m else None
+
+
+def row_label(table: str, domain_key: str) -> str:
+    known = dict(LAYOUTS[table].rows)
+    if domain_key in known:
+        return known[domain_key]
+    if table == "table2":
+        n = size_row_trajectories(domain_key)
+        return str(n) if n is not None else domain_key
+    if table == "table3":
+        m = _MAP_ROW.match(domain_key)
+        if m:
+            return f"{m['map']} {m['variant'].upper()}"
+    return domain_key
+
+
+def metric_of(column: str) -> str:
+    """``conv_sr`` -> ``sr``; ``snap_time`` -> ``time``; ``tl`` -> ``tl``."""
+    return column.split("_", 1)[1] if column.startswith(("conv_", "snap_")) else column
+
+
+def is_integer_column(column: str) -> bool:
+    """Epoch counts and training seconds are printed as integers with thousands separators."""
+    return metric_of(column) in ("epochs", "time")
+
+
+def expected_cells(table: str) -> list[tuple[str, str, str]]:
+    """Every (domain, agent, column) the paper prints a number for, in reading order."""
+    layout = LAYOUTS[table]
+    return [(d, a, c) for d, _ in layout.rows for a, _ in layout.agents for c in layout.columns_for(a)]
