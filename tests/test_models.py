@@ -200,6 +200,42 @@ def test_plan_equals_conv_reference(kind):
     assert ctx.q.shape == (3, 5, 7, 8) and ctx.z.shape == (3, 17, 7, 8) and ctx.classes.shape == (3, 7, 8)
 
 
+def conv_reference_forward(net, image, goal, b0, actions, obs):
+    """The whole network written plainly (conv2d, plain VI, conv-then-mask belief update; paper-literal)."""
+    q, z = conv_reference_plan(net, image, goal, net.cfg.k_for(*image.shape[1:]))
+    batch, height, width = image.shape
+    A, C = net.cfg.num_actions, net.cfg.num_classes
+    onehot = F.one_hot(net.transition.classes(image), C).permute(0, 3, 1, 2).to(image.dtype).unsqueeze(1)
+    weight = net.transition.filter_table().permute(1, 0, 2).reshape(A * C, 1, 3, 3)  # channel a*C + c
+    b, logits = b0, []
+    for t in range(actions.shape[1]):
+        allb = F.conv2d(b.unsqueeze(1), weight, padding=1).view(batch, A, C, height, width)
+        pred = (allb * onehot).sum(2)[torch.arange(batch), actions[:, t]]
+        b = pred * (z * net.f_o(obs[:, t]).view(batch, -1, 1, 1)).sum(1)
+        b = b / (b.sum((1, 2), keepdim=True) + 1e-8)
+        logits.append(net.f_pi((q * b.unsqueeze(1)).sum((2, 3))))
+    return torch.stack(logits, 1)
+
+
+@pytest.mark.parametrize("kind", ["qmdpnet", "transnet"])
+def test_gradients_equal_those_of_a_plain_autograd_implementation(kind):
+    net = net64(kind, seed=5)
+    with torch.no_grad():  # nonzero biases: no structural ties in value iteration
+        for name, p in net.named_parameters():
+            if name.endswith("bias"):
+                p.normal_(0, 0.1)
+    maps, goal, b0, actions, obs = random_inputs(4, 7, 6, 3, seed=11)
+    labels = torch.randint(0, 5, (4, 3), generator=torch.Generator().manual_seed(0))
+    ours, _ = net(maps, goal, b0, torch.ones(4), actions, obs, b0)
+    plain = conv_reference_forward(net, maps, goal, b0, actions, obs)
+    torch.testing.assert_close(ours, plain, rtol=1e-10, atol=1e-10)
+    params = list(net.parameters())
+    got = torch.autograd.grad(F.cross_entropy(ours.reshape(-1, 5), labels.view(-1)), params)
+    want = torch.autograd.grad(F.cross_entropy(plain.reshape(-1, 5), labels.view(-1)), params)
+    for (name, _), a, b in zip(net.named_parameters(), got, want):
+        torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-10, msg=lambda m: f"{name}: {m}")
+
+
 def test_transnet_with_identical_classes_reproduces_qmdpnet():
     qn = net64("qmdpnet", seed=7)
     for exact in (False, True):

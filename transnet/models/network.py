@@ -190,14 +190,14 @@ class PlannerFilterNet(nn.Module):
         batch, height, width = belief.shape
         predicted = predict(ctx.filter_kernels, ctx.classes, belief, action.long(), exact=self.cfg.exact_belief)
         w_obs = self.f_o(obs_bits.to(belief.dtype))  # (B, O)
-        z_obs = torch.bmm(w_obs.unsqueeze(1), ctx.z.view(batch, w_obs.shape[1], -1)).view(batch, height, width)
+        # mul + sum rather than bmm: bmm's backward here is a batch of rank-1 products, slow on CPU
+        z_obs = (ctx.z * w_obs.view(batch, -1, 1, 1)).sum(1)
         b = predicted * z_obs
         return b / (b.sum(dim=(1, 2), keepdim=True) + 1e-8)
 
     def policy(self, ctx: PlanContext, belief: torch.Tensor) -> torch.Tensor:
         """belief (B, H, W) -> action logits (B, A) (no softmax)."""
-        batch = belief.shape[0]
-        q = torch.bmm(ctx.q.view(batch, self.cfg.num_actions, -1), belief.reshape(batch, -1, 1)).squeeze(-1)
+        q = (ctx.q * belief.unsqueeze(1)).sum((2, 3))  # (B, A); mul + sum for a cheap backward (see belief_step)
         return self.f_pi(q)
 
     def forward(self, image: torch.Tensor, goal: torch.Tensor, b0: torch.Tensor, isstart: torch.Tensor,

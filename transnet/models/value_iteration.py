@@ -4,18 +4,21 @@
 
 (SPEC §4.1 VI, with TransNet's per-class kernels of §4.2; |C| = 1 is QMDP-Net). No discount, zero
 padding. The kernel a cell needs is gathered from the (|C|, A, 9) table by its class, so one
-iteration costs 9*A multiply-adds per cell whatever |C| is.
+iteration costs 9*A multiply-adds per cell whatever |C| is (QMDP-Net: one small GEMM).
 
-Why a custom autograd Function: PyTorch's autograd would record ~8 nodes per iteration and, in
-backward, push a dense (A, cells) gradient through every max. But V_k = max_a Q_k routes the
-gradient to one action per cell, so for k < K only that action's kernel carries it backwards:
-dV_{k-1} = fold(K_{a*(s), c(s)} * dV_k). The backward below does exactly that; it is the gradient
-of the same function autograd would differentiate (a subgradient at ties: like ``torch.max(dim)``,
-the first maximal action gets it).
+Why a custom autograd Function: PyTorch's autograd would record ~8 nodes per iteration and push a
+dense (A, cells) gradient through every max. But V_k = max_a Q_k routes the gradient to one action
+per cell, so for k < K only that action's kernel carries it back: dV_{k-1} = fold(K_{row_k} * dV_k).
+The gradients of R and of the kernel table are sums over k of terms filed under the action (table
+column) in use at (k, s); since a cell's maximal action rarely changes from one iteration to the
+next (~1.5 % of (cell, k) pairs with trained weights), they are computed by summation by parts from
+running suffix sums plus a correction at each change. This is the gradient autograd would give
+(at ties, like ``torch.max(dim)``, the first maximal action gets it); tests compare the two.
 
 Internal layout is cell-major, (..., H*W, B): the value image plus one appended zero row lets the
 3x3 neighbourhood gather be a single ``index_select`` whose out-of-grid taps read that zero, and
-``amax(out=...)`` writes each V_k straight into that buffer.
+``amax(out=...)`` writes each V_k straight into that buffer. Memory kept for backward, in floats:
+K*(H*W+1)*B values + (K-1)*(A+2)*H*W*B max indicators (~8 MB at B = 100, 10x10, K = 30).
 
 Determinism: exact same bits on CPU for the same inputs. On CUDA the gradient sums use
 ``index_add_`` / ``scatter_add_`` (atomic adds), so the last bits of gradients may vary between runs.
@@ -43,33 +46,46 @@ def _cell_kernels(flat: torch.Tensor, classes: torch.Tensor, num_actions: int) -
     return flat.index_select(1, rows.view(-1)).view(9, num_actions, -1)
 
 
-def _bellman(neigh: torch.Tensor, reward: torch.Tensor, flat: torch.Tensor, cell_kernels, out: torch.Tensor):
-    """out (A, X) = reward + sum_n kernel[n, a] * neigh[n]; neigh (9, X)."""
-    if cell_kernels is None:  # one kernel per action (QMDP-Net): a single GEMM
-        return torch.addmm(reward, flat.t(), neigh, out=out)
-    torch.addcmul(reward, cell_kernels[0], neigh[0], out=out)
-    for n in range(1, 9):  # 9 fused multiply-adds over (A, X); the tap loop is what makes it memory-friendly
-        out.addcmul_(cell_kernels[n], neigh[n])
-    return out
-
-
 def _iterate(reward, flat, kernels, cells, batch, neigh_idx, k, keep):
-    """Run the K iterations. reward (A, X). Returns Q_K (A, X) and, if ``keep``, the values V_0..V_{K-1}
-    (K, P+1, B) (row P: zeros for out-of-grid taps) and Q_1..Q_{K-1} (K-1, A, X) for the backward."""
+    """Run the K iterations. reward (A, X). Returns Q_K (A, X) and, if ``keep``, what the backward needs: the
+    values V_0..V_{K-1} (K, P+1, B) (row P: zeros for out-of-grid taps) and the indicators [Q_k == V_k] of the
+    maximal actions at k = 1..K-1 (K-1, A, X), computed in place while Q_k is still in cache."""
     num_actions, x = reward.shape
     values = reward.new_zeros(k if keep else 2, cells + 1, batch)
     qs = reward.new_empty(k - 1 if keep else 1, num_actions, x)
     q_out = reward.new_empty(num_actions, x)
+    # per cell: sum of the maximal actions' indices and their number (a tie when > 1)
+    stats = reward.new_empty(k - 1, 2, x) if keep else None
+    stats_w = torch.stack([torch.arange(num_actions), torch.ones(num_actions, dtype=torch.long)]).to(reward)
+    if kernels is None:
+        # one kernel per action (QMDP-Net): Q = [K | I] @ [N; R], one GEMM whose operand holds R below the
+        # 9 neighbourhood rows, so R is added without a copy per iteration
+        operand = reward.new_empty(9 + num_actions, x)
+        operand[9:] = reward
+        lhs = torch.cat([flat.t(), torch.eye(num_actions, dtype=reward.dtype, device=reward.device)], dim=1)
+        neigh = operand[:9]
+    else:
+        neigh = reward.new_empty(9, x)
     for it in range(1, k + 1):
         out = q_out if it == k else qs[it - 1 if keep else 0]
         if it == 1:  # V_0 = 0, so Q_1 = R
             out.copy_(reward)
         else:
-            neigh = values[it - 1 if keep else (it - 1) % 2].index_select(0, neigh_idx).view(9, x)
-            _bellman(neigh, reward, flat, kernels, out)
+            prev = values[it - 1 if keep else (it - 1) % 2]
+            torch.index_select(prev, 0, neigh_idx, out=neigh.view(9 * cells, batch))
+            if kernels is None:
+                torch.mm(lhs, operand, out=out)
+            else:  # per-cell kernels (9, A, X): 9 fused multiply-adds over (A, X)
+                torch.addcmul(reward, kernels[0], neigh[0], out=out)
+                for n in range(1, 9):
+                    out.addcmul_(kernels[n], neigh[n])
         if it < k:
-            torch.amax(out.view(num_actions, cells, batch), dim=0, out=values[it if keep else it % 2, :cells])
-    return q_out, values, qs
+            v = values[it if keep else it % 2, :cells]
+            torch.amax(out.view(num_actions, cells, batch), dim=0, out=v)
+            if keep:
+                torch.ge(out, v.view(1, x), out=out)
+                torch.mm(stats_w, out, out=stats[it - 1])
+    return q_out, values, qs, stats
 
 
 class _ValueIteration(torch.autograd.Function):
@@ -84,18 +100,17 @@ class _ValueIteration(torch.autograd.Function):
         kernels = None if num_classes == 1 else _cell_kernels(flat, classes.reshape(-1), num_actions)
         neigh_idx = neighbour_index(height, width, reward.device).view(-1)
         keep = any(ctx.needs_input_grad[:2])
-        q_out, values, qs = _iterate(reward, flat, kernels, cells, batch, neigh_idx, k, keep)
+        q_out, values, qs, stats = _iterate(reward, flat, kernels, cells, batch, neigh_idx, k, keep)
         if keep:
-            ctx.save_for_backward(reward, classes)  # inputs; the intermediates below are ours to keep
-            ctx.flat, ctx.values, ctx.qs, ctx.kernels = flat, values, qs, kernels
+            ctx.save_for_backward(classes)  # an input; the intermediates below are ours to keep (read-only)
+            ctx.flat, ctx.values, ctx.hits, ctx.stats, ctx.kernels = flat, values, qs, stats, kernels
             ctx.dims = (num_actions, num_classes, cells, batch, height, width, k)
-            ctx.consumed = False  # the backward overwrites qs; a second backward recomputes them
         return q_out.view(num_actions, cells, batch)
 
     @staticmethod
     def backward(ctx, grad_q):
-        reward, classes = ctx.saved_tensors
-        flat, values, qs, kernels = ctx.flat, ctx.values, ctx.qs, ctx.kernels
+        classes, = ctx.saved_tensors
+        flat, values, hit, stats, kernels = ctx.flat, ctx.values, ctx.hits, ctx.stats, ctx.kernels
         num_actions, num_classes, cells, batch, height, width, k = ctx.dims
         x = cells * batch
         device = grad_q.device
@@ -111,71 +126,83 @@ class _ValueIteration(torch.autograd.Function):
         taps = grad_q.new_zeros(9 * cells + 1, batch)  # dL/d(neighbourhood taps); the last row stays 0
         tap_view = taps[:9 * cells].view(9, x)
 
+        neigh_buf = grad_q.new_empty(9 * cells, batch)
+
         def neighbourhood(it):
-            return values[it].index_select(0, neigh_idx).view(9, x)
+            return torch.index_select(values[it], 0, neigh_idx, out=neigh_buf).view(9, x)
 
         # The maximal action of every cell at iterations 1..K-1 (first index on ties, like torch.max(dim)).
-        # The saved Q_k are overwritten by the indicator [Q_k == V_k]; a second backward recomputes them.
-        if ctx.consumed:
-            qs = _iterate(reward.reshape(num_actions, x), flat, kernels, cells, batch, neigh_idx, k, True)[2]
-        ctx.consumed = True
-        hit = torch.ge(qs, values[1:k, :cells].reshape(k - 1, 1, x), out=qs)  # (K-1, A, X), 1.0 where maximal
-        if bool((hit.view(k - 1, -1).sum(1) == x).all()):  # no ties: hit is one-hot (row sums exact below 2^24)
-            weights = torch.arange(num_actions, device=device, dtype=hit.dtype).view(1, 1, -1)
-            best = torch.matmul(weights, hit).view(k - 1, x).long()
+        # hit (K-1, A, X): 1.0 where maximal; stats (K-1, 2, X): sum of the maximal indices, their number.
+        if float(stats[:, 1].sum()) == (k - 1) * x:  # every count is 1: no ties, the sum is the index (exact)
+            best = stats[:, 0].long()
         else:
             weights = torch.arange(num_actions, 0, -1, device=device, dtype=hit.dtype).view(1, -1, 1)
-            best = num_actions - (hit * weights).amax(1).long()
-        rows = classes.view(1, x) * num_actions + best  # (K-1, X): table column in use at (iteration, cell)
+            best = (num_actions - (hit * weights).amax(1).long()).clamp_(max=num_actions - 1)  # (NaN: no hit)
+        rows = best if num_classes == 1 else classes.view(1, x) * num_actions + best  # (K-1, X) table column
         # cells whose maximal action differs from the iteration below (rare once the values settle)
-        changed = (best[1:] != best[:-1]).nonzero()  # (E, 2): (it - 2, cell) for it = 2..K-1, sorted by it
-        counts = torch.bincount(changed[:, 0], minlength=k - 2).tolist() if k > 2 else []
-        change_cells = dict(zip(range(2, k), changed[:, 1].split(counts)))
+        changed = (best[1:] - best[:-1]).nonzero()  # (E, 2): (it - 2, cell) for it = 2..K-1, sorted
+        counts = [0, 0] + (torch.bincount(changed[:, 0], minlength=k - 2).tolist() if k > 2 else [])
+        change_cells = [None, None] + list(changed[:, 1].split(counts[2:]))  # indexed by it
 
-        grad_v = grad_q.new_empty(k - 1, x)  # dL/dV_1 .. dL/dV_{K-1}
-
-        def fold(into):  # transpose of the neighbourhood gather: each cell collects its 9 taps
-            torch.sum(taps.index_select(0, fold_idx).view(9, cells, batch), dim=0, out=into.view(cells, batch))
+        def fold():  # transpose of the neighbourhood gather: each cell collects its 9 taps -> (X,)
+            return taps.index_select(0, fold_idx).view(9, cells, batch).sum(0).view(x)
 
         # step K: the incoming gradient is dense over the actions
         neigh = neighbourhood(k - 1)
         if num_classes == 1:
             grad_flat.addmm_(neigh, grad_q.t())
             torch.mm(flat, grad_q, out=tap_view)
-        else:
-            all_rows = classes.view(1, x) * num_actions + torch.arange(num_actions, device=device).view(-1, 1)
-            grad_flat.index_add_(1, all_rows.view(-1), (neigh.unsqueeze(1) * grad_q.unsqueeze(0)).view(9, -1))
-            torch.sum(kernels * grad_q.unsqueeze(0), dim=1, out=tap_view)
-        fold(grad_v[k - 2])
+        else:  # per-cell kernels: the table gradient sums the cells of each class (a GEMM with the class one-hot)
+            per_cell = (neigh.unsqueeze(1) * grad_q.unsqueeze(0)).view(9 * num_actions, x)  # (9*A, X)
+            onehot = torch.nn.functional.one_hot(classes, num_classes).to(per_cell.dtype)  # (X, C)
+            grad_flat += (per_cell @ onehot).view(9, num_actions, num_classes).transpose(1, 2).reshape(9, -1)
+            torch.mul(kernels[:, 0], grad_q[0], out=tap_view)
+            for a in range(1, num_actions):
+                tap_view.addcmul_(kernels[:, a], grad_q[a])
+        grad_v = fold()  # dL/dV_{K-1}
 
-        # Steps K-1 .. 2: dQ_k = onehot(best_k) * dV_k, so dV_{k-1} = fold(K_{row_k} * dV_k), and the table gets
-        # W_k = N_{k-1} * dV_k in column row_k. By summation by parts, sum_k e(row_k) W_k =
-        # e(row_2) S_2 + sum over changes (e(row_k) - e(row_{k-1})) S_k, with suffix sums S_k = sum_{j >= k} W_j:
-        # one running sum, plus a few columns where a cell's maximal action changes.
-        run = grad_q.new_zeros(9, x)  # S_k
-        snapshots = []  # S_k at the cells that change at k, for k = K-1 .. 3
+        # Steps K-1 .. 1: dQ_k = onehot(best_k) * dV_k, so dV_{k-1} = fold(K_{row_k} * dV_k). R gets dV_k in
+        # action best_k, the table gets W_k = N_{k-1} * dV_k in column row_k. By summation by parts,
+        # sum_k e(row_k) W_k = e(row_lowest) S_lowest + sum over changes (e(row_k) - e(row_{k-1})) S_k, with
+        # suffix sums S_k = sum_{j >= k} W_j: one running sum, plus the few cells whose action changes at k.
+        run_r = torch.zeros_like(grad_v)  # suffix sum of dV_k
+        run_t = grad_q.new_zeros(9, x)  # suffix sum of W_k
+        snap_r, snap_t = [], []  # suffix sums at the changing cells, in descending k
+        rows_at = rows.unbind(0)  # rows_at[it - 1]: columns in use at iteration it
         kern = None  # (9, X): kernel of each cell's maximal action at the current iteration
-        for it in range(k - 1, 1, -1):
+        for it in range(k - 1, 0, -1):
+            run_r += grad_v
+            if counts[it]:
+                snap_r.append(run_r.index_select(0, change_cells[it]))
+            if it == 1:  # V_0 = 0: no kernel gradient and nothing further back
+                break
             if kern is None:
-                kern = flat.index_select(1, rows[it - 1])
-            elif change_cells[it + 1].numel():
+                kern = flat.index_select(1, rows_at[it - 1])
+            elif counts[it + 1]:
                 up = change_cells[it + 1]
-                kern.index_copy_(1, up, flat.index_select(1, rows[it - 1].index_select(0, up)))
-            run.addcmul_(neighbourhood(it - 1), grad_v[it - 1])
-            if it >= 3 and change_cells[it].numel():
-                snapshots.append(run.index_select(1, change_cells[it]))
-            torch.mul(kern, grad_v[it - 1], out=tap_view)
-            fold(grad_v[it - 2])
+                kern.index_copy_(1, up, flat.index_select(1, rows_at[it - 1].index_select(0, up)))
+            run_t.addcmul_(neighbourhood(it - 1), grad_v)
+            if it >= 3 and counts[it]:
+                snap_t.append(run_t.index_select(1, change_cells[it]))
+            torch.mul(kern, grad_v, out=tap_view)
+            grad_v = fold()
 
-        grad_reward.scatter_add_(0, best, grad_v)  # dQ_k = onehot(best_k) * dV_k summed over k = 1..K-1
+        # events (it, cell) in the loop's order: descending it, cells ascending
+        order = torch.argsort(-changed[:, 0], stable=True)
+        at, cell = changed[order, 0] + 2, changed[order, 1]
+        arange_x = torch.arange(x, device=device)
+        flat_reward = grad_reward.view(-1)  # index a * X + cell
+        flat_reward.index_add_(0, best[0] * x + arange_x, run_r)
+        if snap_r:
+            idx = torch.cat([best[at - 1, cell] * x + cell, best[at - 2, cell] * x + cell])
+            val = torch.cat(snap_r)
+            flat_reward.index_add_(0, idx, torch.cat([val, -val]))
         if k > 2:
-            grad_flat.index_add_(1, rows[1], run)
-        if snapshots:  # changes at k = 3..K-1, in the loop's order (descending k)
-            late = changed[:, 0] >= 1  # k >= 3
-            order = torch.argsort(-changed[late, 0], stable=True)  # descending k, cells ascending within k
-            at, cell = changed[late][order, 0] + 2, changed[late][order, 1]
-            idx = torch.cat([rows[at - 1, cell], rows[at - 2, cell]])
-            val = torch.cat(snapshots, dim=1)
+            grad_flat.index_add_(1, rows[1], run_t)
+        if snap_t:
+            late = at >= 3
+            idx = torch.cat([rows[at[late] - 1, cell[late]], rows[at[late] - 2, cell[late]]])
+            val = torch.cat(snap_t, dim=1)
             grad_flat.index_add_(1, idx, torch.cat([val, -val], dim=1))
 
         grad_table = grad_flat.view(9, num_classes, num_actions).permute(1, 2, 0)
