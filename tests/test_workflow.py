@@ -191,9 +191,5 @@ def test_bad_snapshot_epoch_is_a_one_line_config_error(workdir):
 def test_lint_is_clean(workdir):
     res = snakemake(workdir, "--lint", check=False)
     text = res.stdout + res.stderr
-    linted = set(re.findall(r"Lints for (?:snakefile (\S+)|rule \w+ \(line \d+, (\S+)\))", text))
-    linted = {Path(a or b).name for a, b in linted}
-    # figures.smk belongs to the figures stage; everything else must be clean
-    assert linted <= {"figures.smk"}, text[-3000:]
-    if not linted:
-        assert "Congratulations, your workflow is in a good condition!" in text
+    assert "Lints for" not in text, text[-3000:]
+    assert res.returncode == 0 and "Congratulations, your workflow is in a good condition!" in text

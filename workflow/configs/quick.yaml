@@ -1,6 +1,7 @@
-# All three tables at reduced data and epochs: a first look at the trends in <= 3 h on 2 cores.
-# Sizes are 1/10 of the paper's, epochs are capped at 100 (the paper converged after 248-1,565),
-# so expect lower network numbers than the paper's. Outputs: results/quick/.
+# All three tables at reduced data and epochs: a first look at the trends in <= 3 h on 2 cores
+# (estimate ~1 h: a 200-env training epoch takes ~1 s on one core). Data are 1/10 of the paper's and
+# epochs are capped at 200 (the paper converged after 248-1,565), so expect the networks below the
+# paper's numbers. Snapshots at the paper's epochs, except V2 QMDP-Net at the cap. Outputs: results/quick/.
 run: quick
 radish_dir: ../shared/radish
 device: auto
@@ -28,11 +29,11 @@ data:
   v1_training: maze_data
 
 train:
-  max_epochs: 100
-  snapshot_every: 10
-  snapshot_epoch: {qmdpnet: 20, transnet: 10}
+  max_epochs: 200
+  snapshot_every: 50
+  snapshot_epoch: {qmdpnet: 100, transnet: 50}
   snapshot_epoch_by_domain:
-    dynmaze_v2: {qmdpnet: 50, transnet: 10}
+    dynmaze_v2: {qmdpnet: 200, transnet: 50}
   batch_size: 100          # BPTT streams (QN)
   exact_belief: false
 
