@@ -30,9 +30,9 @@ from torch import nn
 
 from transnet.errors import TransnetError
 from transnet.models.config import ModelConfig
-from transnet.models.patches import distinct_rows, patch_columns
+from transnet.models.patches import distinct_patches
 from transnet.models.transition import TransitionModel, predict
-from transnet.models.value_iteration import value_iteration
+from transnet.models.value_iteration import value_iteration_cell_major
 
 
 @dataclass
@@ -171,15 +171,18 @@ class PlannerFilterNet(nn.Module):
         k = self.cfg.k_for(height, width) if k is None else int(k)
         x = torch.cat([self._image_channels(image), goal.unsqueeze(1)], dim=1)  # (B, ch+1, H, W)
         # f_R and f_Z are per-patch functions: run them once per distinct [image, goal] patch (exact)
-        cols, inverse = distinct_rows(x, patch_columns(x))  # (U, (ch+1)*9), (B*H*W,) or None
-        rows = torch.cat([self.f_r(cols), self.f_z(cols[:, :9 * self.cfg.image_channels])], dim=1)  # (U, A+O)
-        if inverse is not None:
-            rows = rows.index_select(0, inverse)
-        rows = rows.view(batch, height * width, -1).transpose(1, 2).reshape(batch, -1, height, width)
-        reward, z = rows[:, :self.cfg.num_actions], rows[:, self.cfg.num_actions:].contiguous()
-        classes = self.transition.classes(image)
-        q = value_iteration(reward, self.transition.planner_table(), classes, k)
-        return PlanContext(q=q.contiguous(), z=z, classes=classes,
+        patches, inverse = distinct_patches(x)  # (U, (ch+1)*9), (B, P) row of each cell's patch
+        r_rows = self.f_r(patches)  # (U, A)
+        z_rows = self.f_z(patches[:, :9 * self.cfg.image_channels])  # (U, O)
+        cells = height * width
+        # value iteration works cell-major (A, P, B); gather R straight into that layout
+        reward = r_rows.t().index_select(1, inverse.t().reshape(-1)).view(-1, cells, batch)
+        classes = self.transition.classes(image)  # (B, H, W)
+        q = value_iteration_cell_major(reward, self.transition.planner_table(), classes.view(batch, cells).t(),
+                                       height, width, k)
+        # batch first: Q (B, A, H, W) contiguous (the policy's GEMM wants it), Z a (B, O, H, W) view of (B, H, W, O)
+        z = z_rows.index_select(0, inverse.view(-1)).view(batch, height, width, -1).permute(0, 3, 1, 2)
+        return PlanContext(q=q.permute(2, 0, 1).reshape(batch, -1, height, width).contiguous(), z=z, classes=classes,
                            filter_kernels=self.transition.filter_table().contiguous())
 
     # -- filtering and acting ---------------------------------------------------------------------
@@ -211,13 +214,24 @@ class PlannerFilterNet(nn.Module):
         """
         ctx = self.plan(image, goal, k)
         dtype = ctx.q.dtype
+        batch, steps = actions.shape
+        height, width = image.shape[-2:]
         start = isstart.to(torch.bool).view(-1, 1, 1)
         b = torch.where(start, b0.to(dtype), belief.detach().to(dtype))
-        logits = []
-        for t in range(actions.shape[1]):
-            b = self.belief_step(ctx, b, actions[:, t], obs[:, t])
-            logits.append(self.policy(ctx, b))
-        return torch.stack(logits, dim=1), b.detach()
+        # what does not depend on the belief is done for all T steps at once (fewer, larger ops; same values
+        # as belief_step/policy step by step): the observation weights Z_o and, after the loop, the policy
+        w_obs = self.f_o(obs.reshape(batch * steps, -1).to(dtype)).view(batch, steps, -1)  # (B, T, O)
+        z_cells = ctx.z.permute(0, 2, 3, 1).reshape(batch, height * width, -1)  # (B, P, O): a view after plan
+        z_obs = torch.bmm(z_cells, w_obs.transpose(1, 2)).view(batch, height, width, steps)  # (B, H, W, T)
+        beliefs = []
+        for t in range(steps):
+            u = predict(ctx.filter_kernels, ctx.classes, b, actions[:, t].long(), exact=self.cfg.exact_belief)
+            u = u * z_obs[..., t]
+            b = u / (u.sum(dim=(1, 2), keepdim=True) + 1e-8)
+            beliefs.append(b)
+        q_cells = ctx.q.reshape(batch, self.cfg.num_actions, -1).transpose(1, 2)  # (B, P, A)
+        q = torch.bmm(torch.stack(beliefs, 1).view(batch, steps, -1), q_cells)  # (B, T, A)
+        return self.f_pi(q), b.detach()
 
 
 def build_model(cfg: ModelConfig, seed: int | None = None) -> PlannerFilterNet:

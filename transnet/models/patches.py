@@ -1,4 +1,4 @@
-"""3x3 input patches for f_R and f_Z, computed once per distinct patch.
+"""3x3 input patches for f_R and f_Z, each distinct patch computed once.
 
 f_R and f_Z are per-cell functions of the zero-padded 3x3 patch of their input ([image, goal] and
 image): convolutions followed by 1x1 layers. On our maps the patches repeat a lot (a batch of 100
@@ -7,8 +7,9 @@ cells), so the networks are run on the distinct patches only and the result is g
 every cell. This is exact: identical inputs give identical outputs, and autograd sums the gradients
 of the cells that share a patch.
 
-Patches are told apart by an integer key, which needs small non-negative integer inputs (map values
-0..M, one-hot goals); anything else (or too many columns to key exactly) falls back to all cells.
+Patches are told apart by an integer key (the patch's digits in base max+1), which needs small
+non-negative integer inputs (map values 0..M, one-hot goals); anything else, or a key beyond int64,
+falls back to one row per cell.
 """
 
 from __future__ import annotations
@@ -24,23 +25,25 @@ def patch_columns(x: torch.Tensor) -> torch.Tensor:
     return neighbourhoods(x).permute(0, 3, 1, 2).reshape(batch * height * width, channels * 9)
 
 
-def distinct_rows(x: torch.Tensor, cols: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """(distinct rows of ``cols`` (U, D), inverse (N,) with cols == rows[inverse]), or (cols, None) when the
-    input ``x`` whose patches ``cols`` holds is not made of small non-negative integers."""
-    if x.numel() == 0:
-        return cols, None
-    lo, hi = float(x.min()), float(x.max())
-    base = int(hi) + 1
-    columns = cols.shape[1]
-    exact_in = torch.float32 if base ** columns <= 2 ** 24 else torch.float64
-    if lo < 0 or base ** columns > 2 ** 53 or not bool(torch.all(x == x.round())):
-        return cols, None
-    if exact_in == torch.float64 or cols.dtype == torch.float64:
-        exact_in = torch.float64
-    powers = base ** torch.arange(columns, device=cols.device, dtype=torch.float64)
-    key = (cols.to(exact_in) @ powers.to(exact_in)).long()  # every partial sum is an exact integer
-    uniq, inverse = torch.unique(key, return_inverse=True)
-    # first row of each distinct key (any row would do: they are identical; amin keeps it deterministic)
-    first = torch.full((len(uniq),), len(key), dtype=torch.long, device=key.device)
-    first.scatter_reduce_(0, inverse, torch.arange(len(key), device=key.device), reduce="amin")
-    return cols.index_select(0, first), inverse
+def distinct_patches(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """x (B, C, H, W) -> (patches (U, C*9) laid out as ``patch_columns`` rows, inverse (B, H*W) long) with
+    patch_columns(x) == patches[inverse.view(-1)]. U is the number of distinct patches, or B*H*W when the
+    input is not made of small non-negative integers."""
+    batch, channels, height, width = x.shape
+    columns = channels * 9
+    if x.numel():
+        lo, hi = float(x.min()), float(x.max())
+        base = int(hi) + 1
+        if lo >= 0 and base ** columns < 2 ** 62 and bool(torch.all(x == x.round())):
+            # key = sum_j column_j * base^j (integers: exact), summed over the 9 shifted copies of each channel
+            padded = torch.nn.functional.pad(x, (1, 1, 1, 1)).long()  # zero padding, as the convolutions
+            key = torch.zeros(batch, height, width, dtype=torch.long, device=x.device)
+            for c in range(channels):
+                for n in range(9):
+                    u, v = divmod(n, 3)
+                    key += padded[:, c, u:u + height, v:v + width] * base ** (c * 9 + n)
+            uniq, inverse = torch.unique(key.view(batch, -1), return_inverse=True)
+            digits = torch.div(uniq.view(-1, 1), base ** torch.arange(columns, device=x.device), rounding_mode="floor")
+            return (digits % base).to(x.dtype), inverse
+    cols = patch_columns(x)
+    return cols, torch.arange(cols.shape[0], device=x.device).view(batch, height * width)

@@ -48,15 +48,18 @@ def _cell_kernels(flat: torch.Tensor, classes: torch.Tensor, num_actions: int) -
 
 def _iterate(reward, flat, kernels, cells, batch, neigh_idx, k, keep):
     """Run the K iterations. reward (A, X). Returns Q_K (A, X) and, if ``keep``, what the backward needs: the
-    values V_0..V_{K-1} (K, P+1, B) (row P: zeros for out-of-grid taps) and the indicators [Q_k == V_k] of the
-    maximal actions at k = 1..K-1 (K-1, A, X), computed in place while Q_k is still in cache."""
+    values V_0..V_{K-1} (K, P+1, B) (row P: zeros for out-of-grid taps) and, for k = 1..K-1, the first maximal
+    action of every cell as A - max_a([Q_k(a) == V_k] * (A - a)) (K-1, X) (exact small integers)."""
     num_actions, x = reward.shape
     values = reward.new_zeros(k if keep else 2, cells + 1, batch)
-    qs = reward.new_empty(k - 1 if keep else 1, num_actions, x)
+    first = reward.new_empty(k - 1, x) if keep else None
     q_out = reward.new_empty(num_actions, x)
-    # per cell: sum of the maximal actions' indices and their number (a tie when > 1)
-    stats = reward.new_empty(k - 1, 2, x) if keep else None
-    stats_w = torch.stack([torch.arange(num_actions), torch.ones(num_actions, dtype=torch.long)]).to(reward)
+    q_work = reward.new_empty(num_actions, x)  # Q_k for k < K: one buffer that stays in cache
+    descending = torch.arange(num_actions, 0, -1, dtype=reward.dtype, device=reward.device).view(-1, 1)
+    # views made once: the loop below is a handful of tensor ops per iteration and Python overhead matters
+    value_rows = values.unbind(0)
+    value_cells = [v[:cells] for v in value_rows]
+    first_rows = first.unbind(0) if keep else None
     if kernels is None:
         # one kernel per action (QMDP-Net): Q = [K | I] @ [N; R], one GEMM whose operand holds R below the
         # 9 neighbourhood rows, so R is added without a copy per iteration
@@ -66,26 +69,27 @@ def _iterate(reward, flat, kernels, cells, batch, neigh_idx, k, keep):
         neigh = operand[:9]
     else:
         neigh = reward.new_empty(9, x)
+        kern_taps, neigh_taps = kernels.unbind(0), neigh.unbind(0)
+    neigh_rows = neigh.view(9 * cells, batch)
     for it in range(1, k + 1):
-        out = q_out if it == k else qs[it - 1 if keep else 0]
+        out = q_out if it == k else q_work
         if it == 1:  # V_0 = 0, so Q_1 = R
             out.copy_(reward)
         else:
-            prev = values[it - 1 if keep else (it - 1) % 2]
-            torch.index_select(prev, 0, neigh_idx, out=neigh.view(9 * cells, batch))
+            torch.index_select(value_rows[(it - 1) if keep else (it - 1) % 2], 0, neigh_idx, out=neigh_rows)
             if kernels is None:
                 torch.mm(lhs, operand, out=out)
             else:  # per-cell kernels (9, A, X): 9 fused multiply-adds over (A, X)
-                torch.addcmul(reward, kernels[0], neigh[0], out=out)
+                torch.addcmul(reward, kern_taps[0], neigh_taps[0], out=out)
                 for n in range(1, 9):
-                    out.addcmul_(kernels[n], neigh[n])
+                    out.addcmul_(kern_taps[n], neigh_taps[n])
         if it < k:
-            v = values[it if keep else it % 2, :cells]
+            v = value_cells[it if keep else it % 2]
             torch.amax(out.view(num_actions, cells, batch), dim=0, out=v)
-            if keep:
-                torch.ge(out, v.view(1, x), out=out)
-                torch.mm(stats_w, out, out=stats[it - 1])
-    return q_out, values, qs, stats
+            if keep:  # first maximal action, while Q_k is in cache (Q_k itself is not kept)
+                torch.ge(out, v.view(1, x), out=out).mul_(descending)
+                torch.amax(out, dim=0, out=first_rows[it - 1])
+    return q_out, values, first
 
 
 class _ValueIteration(torch.autograd.Function):
@@ -100,17 +104,17 @@ class _ValueIteration(torch.autograd.Function):
         kernels = None if num_classes == 1 else _cell_kernels(flat, classes.reshape(-1), num_actions)
         neigh_idx = neighbour_index(height, width, reward.device).view(-1)
         keep = any(ctx.needs_input_grad[:2])
-        q_out, values, qs, stats = _iterate(reward, flat, kernels, cells, batch, neigh_idx, k, keep)
+        q_out, values, first = _iterate(reward, flat, kernels, cells, batch, neigh_idx, k, keep)
         if keep:
             ctx.save_for_backward(classes)  # an input; the intermediates below are ours to keep (read-only)
-            ctx.flat, ctx.values, ctx.hits, ctx.stats, ctx.kernels = flat, values, qs, stats, kernels
+            ctx.flat, ctx.values, ctx.first, ctx.kernels = flat, values, first, kernels
             ctx.dims = (num_actions, num_classes, cells, batch, height, width, k)
         return q_out.view(num_actions, cells, batch)
 
     @staticmethod
     def backward(ctx, grad_q):
         classes, = ctx.saved_tensors
-        flat, values, hit, stats, kernels = ctx.flat, ctx.values, ctx.hits, ctx.stats, ctx.kernels
+        flat, values, first, kernels = ctx.flat, ctx.values, ctx.first, ctx.kernels
         num_actions, num_classes, cells, batch, height, width, k = ctx.dims
         x = cells * batch
         device = grad_q.device
@@ -127,25 +131,34 @@ class _ValueIteration(torch.autograd.Function):
         tap_view = taps[:9 * cells].view(9, x)
 
         neigh_buf = grad_q.new_empty(9 * cells, batch)
+        neigh_view = neigh_buf.view(9, x)
+        value_rows = values.unbind(0)
 
         def neighbourhood(it):
-            return torch.index_select(values[it], 0, neigh_idx, out=neigh_buf).view(9, x)
+            torch.index_select(value_rows[it], 0, neigh_idx, out=neigh_buf)
+            return neigh_view
 
-        # The maximal action of every cell at iterations 1..K-1 (first index on ties, like torch.max(dim)).
-        # hit (K-1, A, X): 1.0 where maximal; stats (K-1, 2, X): sum of the maximal indices, their number.
-        if float(stats[:, 1].sum()) == (k - 1) * x:  # every count is 1: no ties, the sum is the index (exact)
-            best = stats[:, 0].long()
-        else:
-            weights = torch.arange(num_actions, 0, -1, device=device, dtype=hit.dtype).view(1, -1, 1)
-            best = (num_actions - (hit * weights).amax(1).long()).clamp_(max=num_actions - 1)  # (NaN: no hit)
-        rows = best if num_classes == 1 else classes.view(1, x) * num_actions + best  # (K-1, X) table column
+        # The maximal action of every cell at iterations 1..K-1 (first index on ties, like torch.max(dim));
+        # clamped because a NaN value has no maximal action.
+        best = (num_actions - first.long()).clamp_(0, num_actions - 1)  # (K-1, X)
+
+        def table_column(it, cells_=None):  # column c*A + a of the flat table in use at iteration it
+            a = best[it - 1] if cells_ is None else best[it - 1].index_select(0, cells_)
+            if num_classes == 1:
+                return a
+            c = classes if cells_ is None else classes.index_select(0, cells_)
+            return c * num_actions + a
         # cells whose maximal action differs from the iteration below (rare once the values settle)
         changed = (best[1:] - best[:-1]).nonzero()  # (E, 2): (it - 2, cell) for it = 2..K-1, sorted
         counts = [0, 0] + (torch.bincount(changed[:, 0], minlength=k - 2).tolist() if k > 2 else [])
         change_cells = [None, None] + list(changed[:, 1].split(counts[2:]))  # indexed by it
 
+        fold_buf = grad_q.new_empty(9 * cells, batch)
+        fold_view = fold_buf.view(9, cells, batch)
+
         def fold():  # transpose of the neighbourhood gather: each cell collects its 9 taps -> (X,)
-            return taps.index_select(0, fold_idx).view(9, cells, batch).sum(0).view(x)
+            torch.index_select(taps, 0, fold_idx, out=fold_buf)
+            return fold_view.sum(0).view(x)
 
         # step K: the incoming gradient is dense over the actions
         neigh = neighbourhood(k - 1)
@@ -156,9 +169,10 @@ class _ValueIteration(torch.autograd.Function):
             per_cell = (neigh.unsqueeze(1) * grad_q.unsqueeze(0)).view(9 * num_actions, x)  # (9*A, X)
             onehot = torch.nn.functional.one_hot(classes, num_classes).to(per_cell.dtype)  # (X, C)
             grad_flat += (per_cell @ onehot).view(9, num_actions, num_classes).transpose(1, 2).reshape(9, -1)
-            torch.mul(kernels[:, 0], grad_q[0], out=tap_view)
+            per_action, grads = kernels.unbind(1), grad_q.unbind(0)
+            torch.mul(per_action[0], grads[0], out=tap_view)
             for a in range(1, num_actions):
-                tap_view.addcmul_(kernels[:, a], grad_q[a])
+                tap_view.addcmul_(per_action[a], grads[a])
         grad_v = fold()  # dL/dV_{K-1}
 
         # Steps K-1 .. 1: dQ_k = onehot(best_k) * dV_k, so dV_{k-1} = fold(K_{row_k} * dV_k). R gets dV_k in
@@ -168,7 +182,6 @@ class _ValueIteration(torch.autograd.Function):
         run_r = torch.zeros_like(grad_v)  # suffix sum of dV_k
         run_t = grad_q.new_zeros(9, x)  # suffix sum of W_k
         snap_r, snap_t = [], []  # suffix sums at the changing cells, in descending k
-        rows_at = rows.unbind(0)  # rows_at[it - 1]: columns in use at iteration it
         kern = None  # (9, X): kernel of each cell's maximal action at the current iteration
         for it in range(k - 1, 0, -1):
             run_r += grad_v
@@ -177,10 +190,10 @@ class _ValueIteration(torch.autograd.Function):
             if it == 1:  # V_0 = 0: no kernel gradient and nothing further back
                 break
             if kern is None:
-                kern = flat.index_select(1, rows_at[it - 1])
+                kern = flat.index_select(1, table_column(it))
             elif counts[it + 1]:
                 up = change_cells[it + 1]
-                kern.index_copy_(1, up, flat.index_select(1, rows_at[it - 1].index_select(0, up)))
+                kern.index_copy_(1, up, flat.index_select(1, table_column(it, up)))
             run_t.addcmul_(neighbourhood(it - 1), grad_v)
             if it >= 3 and counts[it]:
                 snap_t.append(run_t.index_select(1, change_cells[it]))
@@ -198,10 +211,15 @@ class _ValueIteration(torch.autograd.Function):
             val = torch.cat(snap_r)
             flat_reward.index_add_(0, idx, torch.cat([val, -val]))
         if k > 2:
-            grad_flat.index_add_(1, rows[1], run_t)
+            grad_flat.index_add_(1, table_column(2), run_t)
         if snap_t:
             late = at >= 3
-            idx = torch.cat([rows[at[late] - 1, cell[late]], rows[at[late] - 2, cell[late]]])
+            at_l, cell_l = at[late], cell[late]
+            col = best[at_l - 1, cell_l], best[at_l - 2, cell_l]
+            if num_classes > 1:
+                cls_l = classes.index_select(0, cell_l) * num_actions
+                col = col[0] + cls_l, col[1] + cls_l
+            idx = torch.cat(col)
             val = torch.cat(snap_t, dim=1)
             grad_flat.index_add_(1, idx, torch.cat([val, -val], dim=1))
 
@@ -216,12 +234,18 @@ def value_iteration(reward: torch.Tensor, table: torch.Tensor, classes: torch.Te
     Differentiable in ``reward`` and ``table`` (custom backward, see module docstring).
     """
     batch, num_actions, height, width = reward.shape
-    if k < 1:
-        raise ValueError(f"value iteration needs k >= 1, got {k}")
     r_cm = reward.reshape(batch, num_actions, height * width).permute(1, 2, 0).contiguous()  # (A, P, B)
     c_cm = classes.reshape(batch, height * width).t().contiguous()  # (P, B)
-    q_cm = _ValueIteration.apply(r_cm, table.contiguous(), c_cm, height, width, int(k))
+    q_cm = value_iteration_cell_major(r_cm, table, c_cm, height, width, k)
     return q_cm.permute(2, 0, 1).reshape(batch, num_actions, height, width)
+
+
+def value_iteration_cell_major(reward: torch.Tensor, table: torch.Tensor, classes: torch.Tensor, height: int,
+                               width: int, k: int) -> torch.Tensor:
+    """``value_iteration`` in the internal layout: reward (A, H*W, B), classes (H*W, B) -> Q_K (A, H*W, B)."""
+    if k < 1:
+        raise ValueError(f"value iteration needs k >= 1, got {k}")
+    return _ValueIteration.apply(reward.contiguous(), table.contiguous(), classes.contiguous(), height, width, int(k))
 
 
 def value_iteration_reference(reward: torch.Tensor, table: torch.Tensor, classes: torch.Tensor, k: int) -> torch.Tensor:
