@@ -140,18 +140,23 @@ class _ValueIteration(torch.autograd.Function):
 
         # The maximal action of every cell at iterations 1..K-1 (first index on ties, like torch.max(dim));
         # clamped because a NaN value has no maximal action.
-        best = (num_actions - first.long()).clamp_(0, num_actions - 1)  # (K-1, X)
+        best_f = torch.sub(num_actions, first).clamp_(0, num_actions - 1)  # (K-1, X), float: cheap arithmetic
+        best = best_f.long()
+        offset = classes * num_actions if num_classes > 1 else None  # column c*A + a of the flat table
 
-        def table_column(it, cells_=None):  # column c*A + a of the flat table in use at iteration it
-            a = best[it - 1] if cells_ is None else best[it - 1].index_select(0, cells_)
-            if num_classes == 1:
-                return a
-            c = classes if cells_ is None else classes.index_select(0, cells_)
-            return c * num_actions + a
-        # cells whose maximal action differs from the iteration below (rare once the values settle)
-        changed = (best[1:] - best[:-1]).nonzero()  # (E, 2): (it - 2, cell) for it = 2..K-1, sorted
+        # Events: cells whose maximal action differs from the iteration below (rare once the values settle),
+        # as (it, cell) sorted by descending it (the loop's order), cells ascending within an iteration.
+        changed = (best_f[1:] - best_f[:-1]).nonzero()  # (E, 2): (it - 2, cell) for it = 2..K-1
+        order = torch.argsort(-changed[:, 0], stable=True)
+        at, cell = changed[order, 0] + 2, changed[order, 1]
         counts = [0, 0] + (torch.bincount(changed[:, 0], minlength=k - 2).tolist() if k > 2 else [])
-        change_cells = [None, None] + list(changed[:, 1].split(counts[2:]))  # indexed by it
+        sizes = [counts[it] for it in range(k - 1, 1, -1)]  # events per iteration, in the loop's order
+        per_it = dict(zip(range(k - 1, 1, -1), cell.split(sizes)))
+        new_best, old_best = best[at - 1, cell], best[at - 2, cell]  # action at iteration it and at it - 1
+        cell_offset = None if offset is None else offset.index_select(0, cell)
+        new_col = new_best if offset is None else cell_offset + new_best
+        old_col = old_best if offset is None else cell_offset + old_best
+        next_cols = dict(zip(range(k - 1, 1, -1), old_col.split(sizes)))  # the columns they switch to below
 
         fold_buf = grad_q.new_empty(9 * cells, batch)
         fold_view = fold_buf.view(9, cells, batch)
@@ -175,53 +180,44 @@ class _ValueIteration(torch.autograd.Function):
                 tap_view.addcmul_(per_action[a], grads[a])
         grad_v = fold()  # dL/dV_{K-1}
 
-        # Steps K-1 .. 1: dQ_k = onehot(best_k) * dV_k, so dV_{k-1} = fold(K_{row_k} * dV_k). R gets dV_k in
-        # action best_k, the table gets W_k = N_{k-1} * dV_k in column row_k. By summation by parts,
-        # sum_k e(row_k) W_k = e(row_lowest) S_lowest + sum over changes (e(row_k) - e(row_{k-1})) S_k, with
-        # suffix sums S_k = sum_{j >= k} W_j: one running sum, plus the few cells whose action changes at k.
-        run_r = torch.zeros_like(grad_v)  # suffix sum of dV_k
-        run_t = grad_q.new_zeros(9, x)  # suffix sum of W_k
-        snap_r, snap_t = [], []  # suffix sums at the changing cells, in descending k
+        # Steps K-1 .. 1: dQ_k = onehot(best_k) * dV_k, so dV_{k-1} = fold(K_{col_k} * dV_k). R gets dV_k in
+        # action best_k, the table gets W_k = N_{k-1} * dV_k in column col_k. By summation by parts,
+        # sum_k e(col_k) W_k = e(col_lowest) S_lowest + sum over events (e(col_k) - e(col_{k-1})) S_k, with
+        # suffix sums S_k = sum_{j >= k} W_j: one running sum, plus a snapshot of the event cells.
+        run_r = grad_q.new_empty(k - 1, x)  # run_r[it - 1] = sum_{j >= it} dV_j
+        run_rows = run_r.unbind(0)
+        run_t = grad_q.new_zeros(9, x)  # S_it
+        snap_t = []  # S_it at the event cells of iteration it >= 3, in the loop's order
         kern = None  # (9, X): kernel of each cell's maximal action at the current iteration
         for it in range(k - 1, 0, -1):
-            run_r += grad_v
-            if counts[it]:
-                snap_r.append(run_r.index_select(0, change_cells[it]))
+            if it == k - 1:
+                run_rows[it - 1].copy_(grad_v)
+            else:
+                torch.add(run_rows[it], grad_v, out=run_rows[it - 1])
             if it == 1:  # V_0 = 0: no kernel gradient and nothing further back
                 break
             if kern is None:
-                kern = flat.index_select(1, table_column(it))
+                col = best[it - 1] if offset is None else offset + best[it - 1]
+                kern = flat.index_select(1, col)
             elif counts[it + 1]:
-                up = change_cells[it + 1]
-                kern.index_copy_(1, up, flat.index_select(1, table_column(it, up)))
+                kern.index_copy_(1, per_it[it + 1], flat.index_select(1, next_cols[it + 1]))
             run_t.addcmul_(neighbourhood(it - 1), grad_v)
             if it >= 3 and counts[it]:
-                snap_t.append(run_t.index_select(1, change_cells[it]))
+                snap_t.append(run_t.index_select(1, per_it[it]))
             torch.mul(kern, grad_v, out=tap_view)
             grad_v = fold()
 
-        # events (it, cell) in the loop's order: descending it, cells ascending
-        order = torch.argsort(-changed[:, 0], stable=True)
-        at, cell = changed[order, 0] + 2, changed[order, 1]
-        arange_x = torch.arange(x, device=device)
         flat_reward = grad_reward.view(-1)  # index a * X + cell
-        flat_reward.index_add_(0, best[0] * x + arange_x, run_r)
-        if snap_r:
-            idx = torch.cat([best[at - 1, cell] * x + cell, best[at - 2, cell] * x + cell])
-            val = torch.cat(snap_r)
-            flat_reward.index_add_(0, idx, torch.cat([val, -val]))
+        flat_reward.index_add_(0, best[0] * x + torch.arange(x, device=device), run_rows[0])
+        if len(at):
+            val = run_r[at - 1, cell]
+            flat_reward.index_add_(0, torch.cat([new_best * x + cell, old_best * x + cell]), torch.cat([val, -val]))
         if k > 2:
-            grad_flat.index_add_(1, table_column(2), run_t)
+            grad_flat.index_add_(1, best[1] if offset is None else offset + best[1], run_t)
         if snap_t:
             late = at >= 3
-            at_l, cell_l = at[late], cell[late]
-            col = best[at_l - 1, cell_l], best[at_l - 2, cell_l]
-            if num_classes > 1:
-                cls_l = classes.index_select(0, cell_l) * num_actions
-                col = col[0] + cls_l, col[1] + cls_l
-            idx = torch.cat(col)
             val = torch.cat(snap_t, dim=1)
-            grad_flat.index_add_(1, idx, torch.cat([val, -val], dim=1))
+            grad_flat.index_add_(1, torch.cat([new_col[late], old_col[late]]), torch.cat([val, -val], dim=1))
 
         grad_table = grad_flat.view(9, num_classes, num_actions).permute(1, 2, 0)
         return grad_reward.view(num_actions, cells, batch), grad_table, None, None, None, None
