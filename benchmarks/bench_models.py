@@ -15,6 +15,7 @@ TransNet >= 5x faster than conv-then-mask. Figures depend on the machine and its
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -131,6 +132,9 @@ def main() -> None:
         ours, ref = tn64(*b64)[0], ConvThenMaskTransNet(tn64)(*b64)[0]
     print(f"conv-then-mask reference vs ours: max |logit difference| = {float((ours - ref).abs().max()):.2e} (float64)")
 
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"torch {torch.__version__}, {os.cpu_count()} CPUs, load average {load:.1f} (figures are noisy when the "
+          f"machine is busy; more threads than free cores makes them much worse)")
     print(f"batch {BATCH}, BPTT {STEPS}, K {K}, grid {SIZE}x{SIZE}, device {device}; ms per training step: "
           f"wall median [min, max] over {args.steps} steps, and median process CPU ms")
     for threads in args.threads:

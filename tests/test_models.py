@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from transnet.errors import TransnetError
 from transnet.models import ModelConfig, PlanContext, build_model, count_parameters
 from transnet.models.authors import AUTHORS_VARIABLES, authors_state_dict, load_authors_npz
-from transnet.models.transition import class_map, neighbourhoods, predict
+from transnet.models.transition import class_map, predict
 from transnet.models.value_iteration import value_iteration, value_iteration_reference
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -148,7 +148,8 @@ def test_value_iteration_ties_go_to_the_first_maximal_action(num_classes):
     table = torch.softmax(torch.randn(num_classes, 5, 9, generator=g, dtype=torch.float64), -1)
     table[:, 3] = table[:, 1]
     table.requires_grad_()
-    classes = class_map(random_maps(2, 5, 5, seed=1), 1) if num_classes > 1 else torch.zeros(2, 5, 5, dtype=torch.long)
+    classes = (class_map(random_maps(2, 5, 5, seed=1), 1) if num_classes > 1
+               else torch.zeros(2, 5, 5, dtype=torch.long))
     fast = value_iteration(reward, table, classes, 6)
     plain = value_iteration_reference(reward, table, classes, 6)
     upstream = torch.randn(fast.shape, generator=g, dtype=torch.float64)
@@ -290,7 +291,8 @@ def test_exact_and_literal_belief_differ_only_where_classes_vary():
     action = torch.tensor([0])
     varied = class_map(random_maps(1, 6, 6, seed=2), 1)
     assert len(varied.unique()) > 3
-    assert not torch.allclose(predict(table, varied, belief, action, False), predict(table, varied, belief, action, True))
+    literal, exact = predict(table, varied, belief, action, False), predict(table, varied, belief, action, True)
+    assert not torch.allclose(literal, exact)
     uniform = class_map(torch.ones(1, 6, 6, dtype=torch.float64), 1)  # every neighbour blocked: one class
     assert len(uniform.unique()) == 1
     torch.testing.assert_close(predict(table, uniform, belief, action, False),

@@ -17,8 +17,9 @@ running suffix sums plus a correction at each change. This is the gradient autog
 
 Internal layout is cell-major, (..., H*W, B): the value image plus one appended zero row lets the
 3x3 neighbourhood gather be a single ``index_select`` whose out-of-grid taps read that zero, and
-``amax(out=...)`` writes each V_k straight into that buffer. Memory kept for backward, in floats:
-K*(H*W+1)*B values + (K-1)*(A+2)*H*W*B max indicators (~8 MB at B = 100, 10x10, K = 30).
+``amax(out=...)`` writes each V_k straight into that buffer. Kept for the backward: the values V_k and the
+first maximal action of every cell per iteration, (2K - 1) * H*W*B floats (~2.4 MB at B = 100, 10x10,
+K = 30), plus TransNet's per-cell kernels (9*A floats per cell).
 
 Determinism: exact same bits on CPU for the same inputs. On CUDA the gradient sums use
 ``index_add_`` / ``scatter_add_`` (atomic adds), so the last bits of gradients may vary between runs.
