@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from transnet.configs import dataclass_from_dict
 from transnet.errors import TransnetError
 
 KINDS = ("qmdpnet", "transnet")
@@ -61,11 +62,4 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<model_config>") -> "ModelConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise TransnetError(f"{source}: unknown model config keys {unknown}; expected some of {sorted(names)}")
-        try:
-            return cls(**d)
-        except TypeError as exc:
-            raise TransnetError(f"{source}: bad model config ({exc})") from None
+        return dataclass_from_dict(cls, d, source, "model config")

@@ -13,6 +13,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from transnet.configs import dataclass_from_dict
 from transnet.errors import TransnetError
 
 MODEL_KINDS = ("qmdpnet", "transnet")
@@ -81,14 +82,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<config>") -> "TrainConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise TransnetError(f"{source}: unknown training config keys {unknown}")
-        try:
-            return cls(**d)
-        except TypeError as exc:
-            raise TransnetError(f"{source}: bad training config ({exc})") from None
+        return dataclass_from_dict(cls, d, source, "training config")
 
 
 @dataclass(frozen=True)
