@@ -259,10 +259,7 @@ def build_dataset(
 
 def _assemble(world: _World, env_results: list[dict], seed, envs, per_env, exact_expert) -> TrajectoryDataset:
     trajs = [(j, t) for j, e in enumerate(env_results) for t in e["trajs"]]
-    lens = np.array([t["length"] for _, t in trajs], dtype=np.int64)
-    offsets = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
     maps = np.stack([e["grid"] for e in env_results]).astype(np.uint8)
-    env_of = np.array([j for j, _ in trajs], dtype=np.int32)
     spec = world.spec
     meta = dict(
         domain=spec.name,
@@ -281,23 +278,7 @@ def _assemble(world: _World, env_results: list[dict], seed, envs, per_env, exact
     )
     if spec.generator == "grid":
         meta["p_obstacle"] = float(spec.p_obstacle)
-    return TrajectoryDataset(
-        meta=meta,
-        maps=maps,
-        images=maps.copy(),
-        traj_env=env_of,
-        traj_start=np.array([t["start"] for _, t in trajs], dtype=np.int32),
-        traj_goal=np.array([t["goal"] for _, t in trajs], dtype=np.int32),
-        traj_b0=np.stack([t["b0"] for _, t in trajs]).astype(np.float32),
-        traj_offset=offsets,
-        traj_len=lens.astype(np.int32),
-        traj_success=np.ones(len(trajs), dtype=bool),
-        traj_collisions=np.array([t["collisions"] for _, t in trajs], dtype=np.int32),
-        step_state=np.concatenate([t["states"] for _, t in trajs]).astype(np.int32),
-        step_action=np.concatenate([t["actions"] for _, t in trajs]).astype(np.int8),
-        step_obs=np.concatenate([t["obs"] for _, t in trajs]).astype(np.uint8),
-        step_image=np.repeat(env_of, lens).astype(np.int32),
-    )
+    return TrajectoryDataset.from_trajectories(meta, maps, maps.copy(), trajs)
 
 
 def build_scenarios(

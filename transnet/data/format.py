@@ -76,6 +76,41 @@ class TrajectoryDataset:
     def arrays(self) -> dict[str, np.ndarray]:
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "meta"}
 
+    @classmethod
+    def from_trajectories(cls, meta: dict, maps: np.ndarray, images: np.ndarray, trajs: list[tuple[int, dict]],
+                          step_images: list[np.ndarray] | None = None) -> "TrajectoryDataset":
+        """Flatten successful expert trajectories into the ragged layout.
+
+        trajs: (env index, trajectory) pairs; a trajectory is a dict with ``start``, ``goal``, ``b0`` (H, W),
+        ``collisions`` and per-step arrays ``states``, ``actions``, ``obs`` (codes) of length L.
+        step_images: per trajectory, the image index of each step (default: the environment's own image).
+        """
+        env_of = np.array([e for e, _ in trajs], dtype=np.int32)
+        lens = np.array([len(t["actions"]) for _, t in trajs], dtype=np.int64)
+        if step_images is None:
+            step_image = np.repeat(env_of, lens)
+        else:
+            step_image = np.concatenate(step_images) if step_images else np.zeros(0, np.int32)
+        cat = lambda key, dtype: np.concatenate([t[key] for _, t in trajs]).astype(dtype) if trajs else (
+            np.zeros(0, dtype))
+        return cls(
+            meta=meta,
+            maps=np.asarray(maps, dtype=np.uint8),
+            images=np.asarray(images, dtype=np.uint8),
+            traj_env=env_of,
+            traj_start=np.array([t["start"] for _, t in trajs], dtype=np.int32),
+            traj_goal=np.array([t["goal"] for _, t in trajs], dtype=np.int32),
+            traj_b0=np.stack([t["b0"] for _, t in trajs]).astype(np.float32),
+            traj_offset=np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64),
+            traj_len=lens.astype(np.int32),
+            traj_success=np.ones(len(trajs), dtype=bool),
+            traj_collisions=np.array([t["collisions"] for _, t in trajs], dtype=np.int32),
+            step_state=cat("states", np.int32),
+            step_action=cat("actions", np.int8),
+            step_obs=cat("obs", np.uint8),
+            step_image=step_image.astype(np.int32),
+        )
+
 
 @dataclass
 class ScenarioSet:

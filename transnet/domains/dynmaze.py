@@ -415,9 +415,6 @@ def _v2_chunk(job, report=None) -> list[_EnvSlot]:
 def _assemble(spec, slots: list[_EnvSlot], per_env: int, seed: int, marking: str, exact_expert: bool):
     H, W = spec.H, spec.W
     traj = [(i, slot.kept[j]) for i, slot in enumerate(slots) for j in range(per_env)]
-    lens = np.array([len(t["action"]) for _, t in traj], dtype=np.int64)
-    offsets = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
-    env_of = np.array([i for i, _ in traj], dtype=np.int32)
     meta = dict(
         domain=spec.name, generator="dynmaze", H=H, W=W, p_move=float(spec.p_move), p_obs=float(spec.p_obs),
         limit=int(spec.resolved_limit(H, W)), seed=int(seed), split="train", envs=len(slots), per_env=int(per_env),
@@ -426,20 +423,11 @@ def _assemble(spec, slots: list[_EnvSlot], per_env: int, seed: int, marking: str
         swap_every=TRAIN_SWAP_EVERY, swap_prob=min(1.0, TRAIN_SWAP_EVERY * spec.swap_prob),
         image_index="2 * env + gate state (0 = A open, 1 = B open)",
     )
-    return TrajectoryDataset(
-        meta=meta,
-        maps=np.stack([slot.env.base for slot in slots]).astype(np.uint8),
-        images=np.concatenate([slot.images for slot in slots]).astype(np.uint8),
-        traj_env=env_of,
-        traj_start=np.array([t["start"] for _, t in traj], dtype=np.int32),
-        traj_goal=np.array([t["goal"] for _, t in traj], dtype=np.int32),
-        traj_b0=np.stack([t["b0"] for _, t in traj]).astype(np.float32),
-        traj_offset=offsets,
-        traj_len=lens.astype(np.int32),
-        traj_success=np.ones(len(traj), dtype=bool),
-        traj_collisions=np.array([t["collisions"] for _, t in traj], dtype=np.int32),
-        step_state=np.concatenate([t["state"] for _, t in traj]).astype(np.int32),
-        step_action=np.concatenate([t["action"] for _, t in traj]).astype(np.int8),
-        step_obs=np.concatenate([t["obs"] for _, t in traj]).astype(np.uint8),
-        step_image=np.concatenate([2 * i + t["gate"] for i, t in traj]).astype(np.int32),
+    renamed = [(i, {**t, "states": t["state"], "actions": t["action"]}) for i, t in traj]
+    return TrajectoryDataset.from_trajectories(
+        meta,
+        maps=np.stack([slot.env.base for slot in slots]),
+        images=np.concatenate([slot.images for slot in slots]),
+        trajs=renamed,
+        step_images=[2 * i + t["gate"] for i, t in traj],
     )
