@@ -20,7 +20,7 @@ rule train_policy:
         f"{LOGS}/train/{{domain}}/{{model}}/n{{ntraj}}/s{{seed}}.log",
     benchmark:
         f"{BENCH}/train/{{domain}}/{{model}}/n{{ntraj}}/s{{seed}}.tsv"
-    threads: 2
+    threads: 1  # small ops: one thread per run and runs in parallel beat two threads per run (measured)
     resources:
         mem_mb=config["mem_mb"]["train_policy"],
         runtime=config["runtime_min"]["train_policy"],
