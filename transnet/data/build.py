@@ -257,27 +257,23 @@ def build_dataset(
     return _assemble(world, env_results, seed, envs, per_env, exact_expert)
 
 
+def _base_meta(world: _World, seed: int, split: str, envs: int, per_env: int) -> dict:
+    """What every dataset and scenario set records about its domain and generation."""
+    spec = world.spec
+    meta = dict(domain=spec.name, generator=spec.generator, H=int(world.H), W=int(world.W),
+                p_move=float(spec.p_move), p_obs=float(spec.p_obs), limit=int(world.limit), seed=int(seed),
+                split=split, envs=int(envs), per_env=int(per_env))
+    if spec.generator == "grid":
+        meta["p_obstacle"] = float(spec.p_obstacle)
+    return meta
+
+
 def _assemble(world: _World, env_results: list[dict], seed, envs, per_env, exact_expert) -> TrajectoryDataset:
     trajs = [(j, t) for j, e in enumerate(env_results) for t in e["trajs"]]
     maps = np.stack([e["grid"] for e in env_results]).astype(np.uint8)
-    spec = world.spec
-    meta = dict(
-        domain=spec.name,
-        generator=spec.generator,
-        H=int(world.H),
-        W=int(world.W),
-        p_move=float(spec.p_move),
-        p_obs=float(spec.p_obs),
-        limit=int(world.limit),
-        seed=int(seed),
-        split="train",
-        envs=int(envs),
-        per_env=int(per_env),
-        expert="qn_exact" if exact_expert else "lci",
-        map_redraws=int(sum(e["redraws"] for e in env_results)),
-    )
-    if spec.generator == "grid":
-        meta["p_obstacle"] = float(spec.p_obstacle)
+    meta = _base_meta(world, seed, "train", envs, per_env)
+    meta.update(expert="qn_exact" if exact_expert else "lci",
+                map_redraws=int(sum(e["redraws"] for e in env_results)))
     return TrajectoryDataset.from_trajectories(meta, maps, maps.copy(), trajs)
 
 
@@ -310,24 +306,8 @@ def build_scenarios(
             goals.append(task.goal)
             b0s.append(task.b0)
             seeds.append(noise)
-    meta = dict(
-        domain=spec.name,
-        generator=spec.generator,
-        H=int(world.H),
-        W=int(world.W),
-        p_move=float(spec.p_move),
-        p_obs=float(spec.p_obs),
-        limit=int(world.limit),
-        K=int(spec.k_iterations(world.H, world.W)),
-        seed=int(seed),
-        split="eval",
-        envs=int(envs),
-        per_env=int(per_env),
-        swap_prob=0.0,
-        v2_marking=None,
-    )
-    if spec.generator == "grid":
-        meta["p_obstacle"] = float(spec.p_obstacle)
+    meta = _base_meta(world, seed, "eval", envs, per_env)
+    meta.update(K=int(spec.k_iterations(world.H, world.W)), swap_prob=0.0, v2_marking=None)
     return ScenarioSet(
         meta=meta,
         maps=np.stack(maps).astype(np.uint8),

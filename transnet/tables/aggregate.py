@@ -102,15 +102,19 @@ def parse_entry(text: str) -> Entry:
     return Entry(seed=seed, **fields)
 
 
-def read_summary(path: str | Path) -> dict[str, float | str]:
-    """The single row of an evaluation summary CSV; numbers as floats (NaN where empty)."""
-    path = Path(path)
+def _read_csv(path: Path) -> pd.DataFrame:
     if not path.is_file():
         raise TransnetError(f"{path}: file not found")
     try:
-        df = pd.read_csv(path)
+        return pd.read_csv(path)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise TransnetError(f"{path}: not a readable CSV ({exc})") from None
+
+
+def read_summary(path: str | Path) -> dict[str, float | str]:
+    """The single row of an evaluation summary CSV; numbers as floats (NaN where empty)."""
+    path = Path(path)
+    df = _read_csv(path)
     missing = [c for c in SUMMARY_COLUMNS if c not in df.columns]
     if missing:
         raise TransnetError(f"{path}: missing columns {missing}; expected the summary columns {SUMMARY_COLUMNS}")
@@ -132,12 +136,7 @@ def read_summary(path: str | Path) -> dict[str, float | str]:
 def total_epochs(log_path: str | Path) -> float:
     """Epochs a training run completed: the largest ``epoch`` in its ``log.csv`` (epochs count from 1)."""
     path = Path(log_path)
-    if not path.is_file():
-        raise TransnetError(f"{path}: file not found")
-    try:
-        df = pd.read_csv(path)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise TransnetError(f"{path}: not a readable CSV ({exc})") from None
+    df = _read_csv(path)
     if "epoch" not in df.columns or df["epoch"].dropna().empty:
         raise TransnetError(f"{path}: expected a training log with a non-empty 'epoch' column")
     return float(pd.to_numeric(df["epoch"], errors="coerce").max())
