@@ -1,7 +1,7 @@
 # The paper's experiments (Tables 1-3), at the paper's sizes. Outputs: results/paper/.
 # Every key is spelled out; workflow/schemas/config.schema.yaml documents each one.
 run: paper
-radish_dir: ../shared/radish
+radish_dir: maps/radish/cache  # git-ignored; missing images are downloaded from the pinned addresses in maps/radish/*.json and sha256-checked
 device: auto          # "cuda" also requests a GPU for train_policy (slurm profile)
 seeds: [0]            # the paper reports one run per network; more seeds -> mean +- 95% CI
 per_env: 5            # successful expert trajectories per environment

@@ -3,7 +3,7 @@
 # epochs are capped at 200 (the paper converged after 248-1,565), so expect the networks below the
 # paper's numbers. Snapshots at the paper's epochs, except V2 QMDP-Net at the cap. Outputs: results/quick/.
 run: quick
-radish_dir: ../shared/radish
+radish_dir: maps/radish/cache  # git-ignored; missing images are downloaded from the pinned addresses in maps/radish/*.json and sha256-checked
 device: auto
 seeds: [0]
 per_env: 5

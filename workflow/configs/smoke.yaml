@@ -1,7 +1,7 @@
 # Every stage and every table on tiny sizes: a wiring test of the whole DAG (<= 5 min on 2 cores).
 # The numbers mean nothing. Outputs: results/smoke/.
 run: smoke
-radish_dir: ../shared/radish
+radish_dir: ../shared/radish  # development/CI copy of the maps (the default is maps/radish/cache)
 device: cpu
 seeds: [0]
 per_env: 2

@@ -28,7 +28,7 @@ properties:
   radish_dir:
     description: Folder holding the Radish map images named by the specs in maps/radish/ (relative to the working directory).
     type: string
-    default: ../shared/radish
+    default: maps/radish/cache
   device:
     description: Torch device for training and evaluation; "cuda" also makes train_policy request a GPU (resource gpu=1).
     enum: [auto, cpu, cuda]
