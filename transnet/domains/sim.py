@@ -121,10 +121,11 @@ class BatchSim:
         n = np.arange(self.num)
         actions = np.asarray(actions, dtype=np.int64)
         d = self.executed_direction(actions)
-        hit = self._blocked[n, self.state, d] & active
+        blocked = self._blocked[n, self.state, d]
+        hit = blocked & active
         W = self.shape[1]
         target = self.state + MOVES[d, 0] * W + MOVES[d, 1]
-        self.state = np.where(active & ~self._blocked[n, self.state, d], target, self.state)
+        self.state = np.where(active & ~blocked, target, self.state)
         changed = np.zeros(self.num, dtype=bool)
         if self.gates is not None:
             open_cell = self.gates.cells[n, self.gate_open]
