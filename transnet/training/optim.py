@@ -31,18 +31,29 @@ class TF1RMSProp(torch.optim.Optimizer):
                 loss = closure()
         for group in self.param_groups:
             lr, rho, mu, eps = group["lr"], group["decay"], group["momentum"], group["epsilon"]
+            params, grads, ms, mom = [], [], [], []
             for p in group["params"]:
                 if p.grad is None:
                     continue
-                g = p.grad
                 state = self.state[p]
                 if not state:
                     state["ms"] = torch.ones_like(p, memory_format=torch.preserve_format)
                     state["mom"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-                ms, mom = state["ms"], state["mom"]
-                ms.mul_(rho).addcmul_(g, g, value=1.0 - rho)
-                mom.mul_(mu).addcdiv_(g, (ms + eps).sqrt_(), value=lr)
-                p.sub_(mom)
+                params.append(p)
+                grads.append(p.grad)
+                ms.append(state["ms"])
+                mom.append(state["mom"])
+            if not params:
+                continue
+            # the same element-wise arithmetic as one tensor at a time, in a few multi-tensor calls (our
+            # networks have ~14 small parameter tensors, so per-tensor op overhead dominates the step)
+            torch._foreach_mul_(ms, rho)
+            torch._foreach_addcmul_(ms, grads, grads, value=1.0 - rho)
+            denom = torch._foreach_add(ms, eps)
+            torch._foreach_sqrt_(denom)
+            torch._foreach_mul_(mom, mu)
+            torch._foreach_addcdiv_(mom, grads, denom, value=lr)
+            torch._foreach_sub_(params, mom)
         return loss
 
     def set_lr(self, lr: float) -> None:
@@ -60,6 +71,5 @@ def clip_grad_global_norm_(params: Iterable[torch.nn.Parameter], clip_norm: floa
         return torch.tensor(0.0)
     norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
     scale = clip_norm / torch.clamp(norm, min=clip_norm)
-    for g in grads:
-        g.mul_(scale)
+    torch._foreach_mul_(grads, scale)
     return norm
