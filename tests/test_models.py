@@ -115,9 +115,10 @@ def test_class_map_rejects_values_beyond_max_feature():
 
 # --- value iteration: the fast backward is the exact gradient --------------------------------------------
 
+@pytest.mark.parametrize("backend", ["fused", "tensor"])
 @pytest.mark.parametrize("num_classes", [1, 16])
 @pytest.mark.parametrize("k", [1, 2, 7])
-def test_value_iteration_matches_plain_autograd(num_classes, k):
+def test_value_iteration_matches_plain_autograd(num_classes, k, backend):
     g = torch.Generator().manual_seed(k + num_classes)
     batch, actions, height, width = 3, 5, 5, 6
     reward = torch.randn(batch, actions, height, width, generator=g, dtype=torch.float64, requires_grad=True)
@@ -127,7 +128,7 @@ def test_value_iteration_matches_plain_autograd(num_classes, k):
         classes = torch.zeros(batch, height, width, dtype=torch.long)
     else:
         classes = class_map(random_maps(batch, height, width, seed=k), 1)
-    fast = value_iteration(reward, table, classes, k)
+    fast = value_iteration(reward, table, classes, k, backend)
     plain = value_iteration_reference(reward, table, classes, k)
     torch.testing.assert_close(fast, plain, rtol=1e-12, atol=1e-12)
     upstream = torch.randn(fast.shape, generator=g, dtype=torch.float64)
@@ -137,8 +138,9 @@ def test_value_iteration_matches_plain_autograd(num_classes, k):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.parametrize("backend", ["fused", "tensor"])
 @pytest.mark.parametrize("num_classes", [1, 16])
-def test_value_iteration_ties_go_to_the_first_maximal_action(num_classes):
+def test_value_iteration_ties_go_to_the_first_maximal_action(num_classes, backend):
     # actions 1 and 3 get the same reward and kernel: every cell has a tie; the gradient takes action 1
     g = torch.Generator().manual_seed(num_classes)
     reward = torch.randn(2, 5, 5, 5, generator=g, dtype=torch.float64)
@@ -150,7 +152,7 @@ def test_value_iteration_ties_go_to_the_first_maximal_action(num_classes):
     table.requires_grad_()
     classes = (class_map(random_maps(2, 5, 5, seed=1), 1) if num_classes > 1
                else torch.zeros(2, 5, 5, dtype=torch.long))
-    fast = value_iteration(reward, table, classes, 6)
+    fast = value_iteration(reward, table, classes, 6, backend)
     plain = value_iteration_reference(reward, table, classes, 6)
     upstream = torch.randn(fast.shape, generator=g, dtype=torch.float64)
     for a, b in zip(torch.autograd.grad(fast, (reward, table), upstream),
@@ -158,21 +160,23 @@ def test_value_iteration_ties_go_to_the_first_maximal_action(num_classes):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
 
 
-def test_value_iteration_gradcheck():
+@pytest.mark.parametrize("backend", ["fused", "tensor"])
+def test_value_iteration_gradcheck(backend):
     g = torch.Generator().manual_seed(0)
     reward = torch.randn(2, 5, 4, 3, generator=g, dtype=torch.float64, requires_grad=True)
     table = torch.softmax(torch.randn(16, 5, 9, generator=g, dtype=torch.float64), -1).requires_grad_()
     classes = torch.randint(0, 16, (2, 4, 3), generator=g)
-    assert torch.autograd.gradcheck(lambda r, t: value_iteration(r, t, classes, 4), (reward, table))
+    assert torch.autograd.gradcheck(lambda r, t: value_iteration(r, t, classes, 4, backend), (reward, table))
 
 
-def test_value_iteration_without_grad_equals_with_grad():
+@pytest.mark.parametrize("backend", ["fused", "tensor"])
+def test_value_iteration_without_grad_equals_with_grad(backend):
     reward = torch.randn(4, 5, 6, 6)
     table = torch.softmax(torch.randn(16, 5, 9), -1)
     classes = class_map(random_maps(4, 6, 6, seed=1).float(), 1)
     with torch.inference_mode():
-        a = value_iteration(reward, table, classes, 10)
-    b = value_iteration(reward.requires_grad_(), table, classes, 10)
+        a = value_iteration(reward, table, classes, 10, backend)
+    b = value_iteration(reward.requires_grad_(), table, classes, 10, backend)
     assert torch.equal(a, b.detach())
 
 

@@ -14,7 +14,8 @@ Speed notes (exact in every case):
 * f_Z's two convolutions have no nonlinearity between them, so they are applied as the single 3x3
   convolution W1 @ W0 (bias W1 @ b0 + b1): the same function of the same parameters, 9x17 instead of
   9x150 + 150x17 multiply-adds per cell.
-* value iteration is ``value_iteration.value_iteration`` (gathered per-cell kernels, custom backward).
+* value iteration is ``value_iteration.value_iteration`` (gathered per-cell kernels, custom backward), the
+  filter ``belief_filter.filter_beliefs``; on CPU both run as fused kernels (``cpu_kernels``).
 
 Shapes (batch first): image, goal, belief (B, H, W); action (B,) long; obs bits (B, 4) [E, S, W, N];
 Q (B, A, H, W); Z (B, O, H, W), O = ``num_obs_channels``; logits (B, A).
@@ -29,9 +30,10 @@ import torch
 from torch import nn
 
 from transnet.errors import TransnetError
+from transnet.models.belief_filter import filter_beliefs
 from transnet.models.config import ModelConfig
 from transnet.models.patches import distinct_patches
-from transnet.models.transition import TransitionModel, predict
+from transnet.models.transition import TransitionModel
 from transnet.models.value_iteration import value_iteration_cell_major
 
 
@@ -180,8 +182,10 @@ class PlannerFilterNet(nn.Module):
         classes = self.transition.classes(image)  # (B, H, W)
         q = value_iteration_cell_major(reward, self.transition.planner_table(), classes.view(batch, cells).t(),
                                        height, width, k)
-        # batch first: Q (B, A, H, W) contiguous (the policy's GEMM wants it), Z a (B, O, H, W) view of (B, H, W, O)
-        z = z_rows.index_select(0, inverse.view(-1)).view(batch, height, width, -1).permute(0, 3, 1, 2)
+        # batch first and contiguous: Q (B, A, H, W) and Z (B, O, H, W), the layouts in which the policy's and the
+        # observation weighting's bmm are fast (a (P, O) @ (O, 1) bmm is ~6x slower than (1, O) @ (O, P))
+        z = z_rows.index_select(0, inverse.view(-1)).view(batch, cells, -1).transpose(1, 2).reshape(batch, -1, height,
+                                                                                                    width)
         return PlanContext(q=q.permute(2, 0, 1).reshape(batch, -1, height, width).contiguous(), z=z, classes=classes,
                            filter_kernels=self.transition.filter_table().contiguous())
 
@@ -191,12 +195,10 @@ class PlannerFilterNet(nn.Module):
                     obs_bits: torch.Tensor) -> torch.Tensor:
         """belief (B, H, W), action (B,) long, obs_bits (B, 4) -> updated belief (B, H, W)."""
         batch, height, width = belief.shape
-        predicted = predict(ctx.filter_kernels, ctx.classes, belief, action.long(), exact=self.cfg.exact_belief)
         w_obs = self.f_o(obs_bits.to(belief.dtype))  # (B, O)
-        # mul + sum rather than bmm: bmm's backward here is a batch of rank-1 products, slow on CPU
-        z_obs = (ctx.z * w_obs.view(batch, -1, 1, 1)).sum(1)
-        b = predicted * z_obs
-        return b / (b.sum(dim=(1, 2), keepdim=True) + 1e-8)
+        z_obs = torch.bmm(w_obs.unsqueeze(1), ctx.z.view(batch, w_obs.shape[1], -1))  # (B, 1, P), as in ``forward``
+        return filter_beliefs(ctx.filter_kernels, ctx.classes, belief, action.view(-1, 1),
+                              z_obs.view(batch, 1, height, width), exact=self.cfg.exact_belief)[:, 0]
 
     def policy(self, ctx: PlanContext, belief: torch.Tensor) -> torch.Tensor:
         """belief (B, H, W) -> action logits (B, A) (no softmax)."""
@@ -221,17 +223,11 @@ class PlannerFilterNet(nn.Module):
         # what does not depend on the belief is done for all T steps at once (fewer, larger ops; same values
         # as belief_step/policy step by step): the observation weights Z_o and, after the loop, the policy
         w_obs = self.f_o(obs.reshape(batch * steps, -1).to(dtype)).view(batch, steps, -1)  # (B, T, O)
-        z_cells = ctx.z.permute(0, 2, 3, 1).reshape(batch, height * width, -1)  # (B, P, O): a view after plan
-        z_obs = torch.bmm(z_cells, w_obs.transpose(1, 2)).view(batch, height, width, steps)  # (B, H, W, T)
-        beliefs = []
-        for t in range(steps):
-            u = predict(ctx.filter_kernels, ctx.classes, b, actions[:, t].long(), exact=self.cfg.exact_belief)
-            u = u * z_obs[..., t]
-            b = u / (u.sum(dim=(1, 2), keepdim=True) + 1e-8)
-            beliefs.append(b)
+        z_obs = torch.bmm(w_obs, ctx.z.view(batch, w_obs.shape[2], -1)).view(batch, steps, height, width)  # Z_o
+        beliefs = filter_beliefs(ctx.filter_kernels, ctx.classes, b, actions, z_obs, exact=self.cfg.exact_belief)
         q_cells = ctx.q.reshape(batch, self.cfg.num_actions, -1).transpose(1, 2)  # (B, P, A)
-        q = torch.bmm(torch.stack(beliefs, 1).view(batch, steps, -1), q_cells)  # (B, T, A)
-        return self.f_pi(q), b.detach()
+        q = torch.bmm(beliefs.view(batch, steps, -1), q_cells)  # (B, T, A)
+        return self.f_pi(q), beliefs[:, -1].detach()
 
 
 def build_model(cfg: ModelConfig, seed: int | None = None) -> PlannerFilterNet:

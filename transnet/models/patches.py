@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import torch
 
+from transnet.models.backend import cpu_kernels, use_fused
 from transnet.models.transition import neighbourhoods
 
 
@@ -31,7 +32,11 @@ def distinct_patches(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     input is not made of small non-negative integers."""
     batch, channels, height, width = x.shape
     columns = channels * 9
-    if x.numel():
+    if x.numel() and use_fused(x):  # the same search as below, as one pass of a hash table (``cpu_kernels``)
+        ok, patches, inverse = cpu_kernels().distinct_patch_rows(x.detach().contiguous().numpy())
+        if ok:
+            return torch.from_numpy(patches), torch.from_numpy(inverse)
+    elif x.numel():
         lo, hi = float(x.min()), float(x.max())
         base = int(hi) + 1
         if lo >= 0 and base ** columns < 2 ** 62 and bool(torch.all(x == x.round())):

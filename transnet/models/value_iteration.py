@@ -21,14 +21,21 @@ Internal layout is cell-major, (..., H*W, B): the value image plus one appended 
 first maximal action of every cell per iteration, (2K - 1) * H*W*B floats (~2.4 MB at B = 100, 10x10,
 K = 30), plus TransNet's per-cell kernels (9*A floats per cell).
 
+Two implementations of the same forward and backward (``backend.use_fused``): tensor ops (``_iterate`` and
+the tensor half of ``_ValueIteration.backward``; any device) and, on CPU, the fused loops of
+``cpu_kernels.vi_forward/vi_backward`` (~4x faster at B = 100, 10x10, K = 30; they keep the same values and
+first maximal actions, as int8, for the backward).
+
 Determinism: exact same bits on CPU for the same inputs. On CUDA the gradient sums use
 ``index_add_`` / ``scatter_add_`` (atomic adds), so the last bits of gradients may vary between runs.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
+from transnet.models.backend import cpu_kernels, use_fused
 from transnet.models.transition import neighbour_index
 
 
@@ -93,10 +100,47 @@ def _iterate(reward, flat, kernels, cells, batch, neigh_idx, k, keep):
     return q_out, values, first
 
 
+def _fused_forward(ctx, reward, table, classes, height, width, k, keep):
+    """``_ValueIteration.forward`` with ``cpu_kernels`` (numpy views of the tensors; nothing is copied)."""
+    kernels = cpu_kernels()
+    num_actions, cells, batch = reward.shape
+    table_np, classes_np = table.detach().numpy(), classes.numpy()
+    if table.shape[0] == 1:  # QMDP-Net: one kernel per action everywhere
+        kern = table_np[0].reshape(num_actions, 9, 1, 1)
+    elif bool((classes == classes[:, :1]).all()):  # one map for the whole batch (e.g. a realistic map's scenarios)
+        kern = kernels.cell_kernels(table_np, np.ascontiguousarray(classes_np[:, :1]))  # (A, 9, P, 1)
+    else:
+        kern = kernels.cell_kernels(table_np, classes_np)  # (A, 9, P, B)
+    values = np.zeros((k if keep else 2, cells + 1, batch), table_np.dtype)
+    best = np.zeros((k - 1 if keep else 0, cells, batch), np.int8)
+    q_out = torch.empty_like(reward)
+    kernels.vi_forward(reward.detach().numpy(), table_np, kern, neighbour_index(height, width, reward.device).numpy(),
+                      k, values, best, q_out.numpy())
+    if keep:
+        ctx.fused_state = (table_np, kern, classes_np, values, best, height, width)
+    return q_out
+
+
+def _fused_backward(ctx, grad_q):
+    """``_ValueIteration.backward`` with ``cpu_kernels``: (grad_reward, grad_table)."""
+    table_np, kern, classes_np, values, best, height, width = ctx.fused_state
+    grad_q = grad_q.contiguous()
+    grad_reward = torch.empty_like(grad_q)
+    grad_table = torch.zeros(table_np.shape, dtype=grad_q.dtype)
+    cpu_kernels().vi_backward(grad_q.numpy(), table_np, kern, classes_np,
+                                 neighbour_index(height, width, grad_q.device).numpy(), values, best,
+                                 grad_reward.numpy(), grad_table.numpy())
+    return grad_reward, grad_table
+
+
 class _ValueIteration(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, reward, table, classes, height, width, k):
+    def forward(ctx, reward, table, classes, height, width, k, fused):
         # reward (A, P, B), table (C, A, 9), classes (P, B) long -> Q_K (A, P, B)
+        keep = any(ctx.needs_input_grad[:2])
+        ctx.fused = fused
+        if fused:
+            return _fused_forward(ctx, reward, table, classes, height, width, k, keep)
         num_actions, cells, batch = reward.shape
         num_classes = table.shape[0]
         x = cells * batch
@@ -104,7 +148,6 @@ class _ValueIteration(torch.autograd.Function):
         flat = table.permute(2, 0, 1).reshape(9, num_classes * num_actions)  # (9, C*A), column c*A + a
         kernels = None if num_classes == 1 else _cell_kernels(flat, classes.reshape(-1), num_actions)
         neigh_idx = neighbour_index(height, width, reward.device).view(-1)
-        keep = any(ctx.needs_input_grad[:2])
         q_out, values, first = _iterate(reward, flat, kernels, cells, batch, neigh_idx, k, keep)
         if keep:
             ctx.save_for_backward(classes)  # an input; the intermediates below are ours to keep (read-only)
@@ -114,6 +157,8 @@ class _ValueIteration(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_q):
+        if ctx.fused:
+            return _fused_backward(ctx, grad_q) + (None,) * 5
         classes, = ctx.saved_tensors
         flat, values, first, kernels = ctx.flat, ctx.values, ctx.first, ctx.kernels
         num_actions, num_classes, cells, batch, height, width, k = ctx.dims
@@ -125,7 +170,7 @@ class _ValueIteration(torch.autograd.Function):
         grad_flat = torch.zeros_like(flat)  # (9, C*A) gradient of the table, column c*A + a
         if k == 1:  # Q_1 = R: no kernel involved
             return grad_reward.view(num_actions, cells, batch), grad_flat.new_zeros(num_classes, num_actions, 9), \
-                None, None, None, None
+                None, None, None, None, None
         neigh_idx = neighbour_index(height, width, device).view(-1)
         fold_idx = _fold_index(height, width, device)
         taps = grad_q.new_zeros(9 * cells + 1, batch)  # dL/d(neighbourhood taps); the last row stays 0
@@ -221,28 +266,32 @@ class _ValueIteration(torch.autograd.Function):
             grad_flat.index_add_(1, torch.cat([new_col[late], old_col[late]]), torch.cat([val, -val], dim=1))
 
         grad_table = grad_flat.view(9, num_classes, num_actions).permute(1, 2, 0)
-        return grad_reward.view(num_actions, cells, batch), grad_table, None, None, None, None
+        return grad_reward.view(num_actions, cells, batch), grad_table, None, None, None, None, None
 
 
-def value_iteration(reward: torch.Tensor, table: torch.Tensor, classes: torch.Tensor, k: int) -> torch.Tensor:
+def value_iteration(reward: torch.Tensor, table: torch.Tensor, classes: torch.Tensor, k: int,
+                    backend: str | None = None) -> torch.Tensor:
     """Q_K of K-step value iteration.
 
     reward (B, A, H, W); table (C, A, 9) softmax kernels; classes (B, H, W) long in [0, C) -> Q_K (B, A, H, W).
-    Differentiable in ``reward`` and ``table`` (custom backward, see module docstring).
+    Differentiable in ``reward`` and ``table`` (custom backward, see module docstring). ``backend``: "auto"
+    (default), "fused" (numba CPU kernels) or "tensor" (tensor ops; any device), see ``backend.use_fused``.
     """
     batch, num_actions, height, width = reward.shape
     r_cm = reward.reshape(batch, num_actions, height * width).permute(1, 2, 0).contiguous()  # (A, P, B)
     c_cm = classes.reshape(batch, height * width).t().contiguous()  # (P, B)
-    q_cm = value_iteration_cell_major(r_cm, table, c_cm, height, width, k)
+    q_cm = value_iteration_cell_major(r_cm, table, c_cm, height, width, k, backend)
     return q_cm.permute(2, 0, 1).reshape(batch, num_actions, height, width)
 
 
 def value_iteration_cell_major(reward: torch.Tensor, table: torch.Tensor, classes: torch.Tensor, height: int,
-                               width: int, k: int) -> torch.Tensor:
+                               width: int, k: int, backend: str | None = None) -> torch.Tensor:
     """``value_iteration`` in the internal layout: reward (A, H*W, B), classes (H*W, B) -> Q_K (A, H*W, B)."""
     if k < 1:
         raise ValueError(f"value iteration needs k >= 1, got {k}")
-    return _ValueIteration.apply(reward.contiguous(), table.contiguous(), classes.contiguous(), height, width, int(k))
+    fused = use_fused(reward, table, choice=backend)
+    return _ValueIteration.apply(reward.contiguous(), table.contiguous(), classes.long().contiguous(), height, width,
+                                 int(k), fused)
 
 
 def value_iteration_reference(reward: torch.Tensor, table: torch.Tensor, classes: torch.Tensor, k: int) -> torch.Tensor:

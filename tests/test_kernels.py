@@ -1,0 +1,181 @@
+"""The fused CPU kernels (transnet.models.cpu_kernels) against the tensor-op paths they replace, and the
+backend choice (transnet.models.backend)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from transnet.models import ModelConfig, build_model
+from transnet.models import backend as kernel_backend
+from transnet.models.belief_filter import filter_beliefs
+from transnet.models.patches import distinct_patches, patch_columns
+from transnet.models.transition import class_map
+from transnet.models.value_iteration import value_iteration
+
+torch.set_num_threads(1)
+
+
+def random_maps(batch, height, width, seed, p=0.3):
+    g = torch.Generator().manual_seed(seed)
+    maps = (torch.rand(batch, height, width, generator=g) < p).double()
+    maps[:, 0, :] = maps[:, -1, :] = maps[:, :, 0] = maps[:, :, -1] = 1
+    return maps
+
+
+def filter_inputs(num_classes, seed, batch=3, height=5, width=6, steps=4, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    table = torch.softmax(torch.randn(num_classes, 5, 9, generator=g, dtype=dtype) * 2, -1)
+    if num_classes == 1:
+        classes = torch.zeros(batch, height, width, dtype=torch.long)
+    else:
+        classes = class_map(random_maps(batch, height, width, seed), 1)
+    b0 = torch.rand(batch, height, width, generator=g, dtype=dtype)
+    b0 = b0 / b0.sum((1, 2), keepdim=True)
+    actions = torch.randint(0, 5, (batch, steps), generator=g)
+    z_obs = torch.rand(batch, steps, height, width, generator=g, dtype=dtype)
+    return table, classes, b0, actions, z_obs
+
+
+# --- value iteration at training size, float32 --------------------------------------------------------------
+
+@pytest.mark.parametrize("num_classes", [1, 16])
+def test_fused_value_iteration_matches_tensor_ops_at_training_size(num_classes):
+    g = torch.Generator().manual_seed(num_classes)
+    reward = torch.randn(20, 5, 10, 10, generator=g).requires_grad_()
+    table = torch.softmax(torch.randn(num_classes, 5, 9, generator=g), -1).requires_grad_()
+    classes = (class_map(random_maps(20, 10, 10, seed=3).float(), 1) if num_classes > 1
+               else torch.zeros(20, 10, 10, dtype=torch.long))
+    upstream = torch.randn(20, 5, 10, 10, generator=g)
+    out = {}
+    for backend in ("fused", "tensor"):
+        q = value_iteration(reward, table, classes, 30, backend)
+        out[backend] = (q, *torch.autograd.grad(q, (reward, table), upstream))
+    # float32 sums of ~10^5 terms in different orders (the table gradient): agree to ~1e-4 relative
+    for fused, tensor in zip(out["fused"], out["tensor"]):
+        torch.testing.assert_close(fused, tensor, rtol=3e-4, atol=1e-4)
+
+
+def test_fused_value_iteration_on_one_map_for_the_whole_batch():
+    # every lane has the same classes (a realistic map's scenarios): the kernels are kept per cell only
+    g = torch.Generator().manual_seed(5)
+    reward = torch.randn(4, 5, 6, 7, generator=g, dtype=torch.float64).requires_grad_()
+    table = torch.softmax(torch.randn(16, 5, 9, generator=g, dtype=torch.float64), -1).requires_grad_()
+    classes = class_map(random_maps(1, 6, 7, seed=4), 1).expand(4, 6, 7)
+    upstream = torch.randn(4, 5, 6, 7, generator=g, dtype=torch.float64)
+    out = {}
+    for backend in ("fused", "tensor"):
+        q = value_iteration(reward, table, classes, 12, backend)
+        out[backend] = (q, *torch.autograd.grad(q, (reward, table), upstream))
+    for fused, tensor in zip(out["fused"], out["tensor"]):
+        torch.testing.assert_close(fused, tensor, rtol=1e-12, atol=1e-12)
+
+
+def test_fused_value_iteration_is_bitwise_repeatable():
+    g = torch.Generator().manual_seed(0)
+    reward = torch.randn(8, 5, 7, 7, generator=g).requires_grad_()
+    table = torch.softmax(torch.randn(16, 5, 9, generator=g), -1).requires_grad_()
+    classes = class_map(random_maps(8, 7, 7, seed=1).float(), 1)
+    runs = []
+    for _ in range(2):
+        q = value_iteration(reward, table, classes, 21, "fused")
+        runs.append((q, *torch.autograd.grad(q.square().sum(), (reward, table))))
+    for a, b in zip(*runs):
+        assert torch.equal(a, b)
+
+
+def test_fused_value_iteration_propagates_nan_like_amax():
+    reward = torch.zeros(1, 5, 3, 3, dtype=torch.float64)
+    reward[0, 2, 1, 1] = float("nan")
+    table = torch.full((1, 5, 9), 1 / 9, dtype=torch.float64)
+    classes = torch.zeros(1, 3, 3, dtype=torch.long)
+    fused = value_iteration(reward, table, classes, 3, "fused")
+    tensor = value_iteration(reward, table, classes, 3, "tensor")
+    assert torch.equal(fused.isnan(), tensor.isnan()) and bool(fused.isnan().any())
+
+
+# --- belief filter ------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("exact", [False, True])
+@pytest.mark.parametrize("num_classes", [1, 16])
+def test_fused_filter_matches_tensor_ops(num_classes, exact):
+    table, classes, b0, actions, z_obs = filter_inputs(num_classes, seed=num_classes + exact)
+    leaves = [t.clone().requires_grad_() for t in (table, b0, z_obs)]
+    g = torch.Generator().manual_seed(7)
+    upstream = torch.randn(b0.shape[0], actions.shape[1], *b0.shape[1:], generator=g, dtype=torch.float64)
+    out = {}
+    for backend in ("fused", "tensor"):
+        beliefs = filter_beliefs(leaves[0], classes, leaves[1], actions, leaves[2], exact=exact, backend=backend)
+        out[backend] = (beliefs, *torch.autograd.grad(beliefs, leaves, upstream))
+    for fused, tensor in zip(out["fused"], out["tensor"]):
+        torch.testing.assert_close(fused, tensor, rtol=1e-10, atol=1e-12)
+    sums = out["fused"][0].sum((2, 3))
+    torch.testing.assert_close(sums, torch.ones_like(sums), rtol=1e-6, atol=1e-6)  # normalised (+1e-8)
+
+
+@pytest.mark.parametrize("exact", [False, True])
+def test_fused_filter_gradcheck(exact):
+    table, classes, b0, actions, z_obs = filter_inputs(16, seed=3, batch=2, height=4, width=3, steps=3)
+    assert torch.autograd.gradcheck(
+        lambda t, b, z: filter_beliefs(t, classes, b, actions, z, exact=exact, backend="fused"),
+        tuple(x.clone().requires_grad_() for x in (table, b0, z_obs)))
+
+
+def test_network_gives_the_same_logits_and_gradients_with_either_backend(monkeypatch):
+    g = torch.Generator().manual_seed(0)
+    maps = random_maps(4, 6, 7, seed=2)
+    goal = torch.zeros(4, 42, dtype=torch.float64)
+    goal[torch.arange(4), torch.randint(0, 42, (4,), generator=g)] = 1
+    goal = goal.view(4, 6, 7)
+    b0 = (1 - maps) / (1 - maps).sum((1, 2), keepdim=True)
+    actions = torch.randint(0, 5, (4, 3), generator=g)
+    obs = torch.randint(0, 2, (4, 3, 4), generator=g).double()
+    for kind in ("qmdpnet", "transnet"):
+        net = build_model(ModelConfig(kind=kind), seed=1).double()
+        results = []
+        for choice in ("fused", "tensor"):
+            monkeypatch.setenv("TRANSNET_KERNELS", choice)
+            net.zero_grad()
+            logits, belief = net(maps, goal, b0, torch.ones(4), actions, obs, b0)
+            logits.square().sum().backward()
+            results.append((logits.detach(), belief, *[p.grad.clone() for p in net.parameters()]))
+        for fused, tensor in zip(*results):
+            torch.testing.assert_close(fused, tensor, rtol=1e-9, atol=1e-11)
+
+
+# --- distinct patches ---------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("max_value", [1, 2])
+def test_fused_distinct_patches_equal_the_torch_unique_path(monkeypatch, max_value):
+    g = torch.Generator().manual_seed(max_value)
+    x = torch.randint(0, max_value + 1, (6, 2, 5, 7), generator=g).float()
+    fused = distinct_patches(x)
+    monkeypatch.setenv("TRANSNET_KERNELS", "tensor")
+    tensor = distinct_patches(x)
+    assert torch.equal(fused[0], tensor[0]) and torch.equal(fused[1], tensor[1])
+    assert torch.equal(fused[0][fused[1].view(-1)], patch_columns(x))  # each cell's own patch
+
+
+def test_fused_distinct_patches_fall_back_to_one_row_per_cell():
+    x = torch.rand(2, 1, 3, 4)  # not integers: no keys
+    patches, inverse = distinct_patches(x)
+    assert torch.equal(patches, patch_columns(x)) and torch.equal(inverse.view(-1), torch.arange(24))
+    x = torch.full((1, 8, 2, 2), 300.0)  # 300**72 does not fit in an int64 key
+    patches, _ = distinct_patches(x)
+    assert patches.shape[0] == 4
+
+
+# --- the choice -----------------------------------------------------------------------------------------------
+
+def test_backend_choice_is_checked(monkeypatch):
+    x = torch.zeros(2, 3)
+    monkeypatch.setenv("TRANSNET_KERNELS", "gpu")
+    with pytest.raises(ValueError, match="TRANSNET_KERNELS"):
+        kernel_backend.use_fused(x)
+    monkeypatch.setenv("TRANSNET_KERNELS", "tensor")
+    assert not kernel_backend.use_fused(x)
+    monkeypatch.delenv("TRANSNET_KERNELS")
+    assert kernel_backend.use_fused(x)  # auto, on CPU
+    assert not kernel_backend.use_fused(x.to(torch.float16))  # auto falls back to tensor ops
+    with pytest.raises(ValueError, match="one dtype"):
+        kernel_backend.use_fused(x, x.double(), choice="fused")

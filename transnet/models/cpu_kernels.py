@@ -1,0 +1,378 @@
+"""Fused CPU kernels (numba): value iteration, the belief filter and distinct input patches.
+
+Each computes the same function (and gradient) as a tensor-op path elsewhere in ``transnet.models``,
+which stays the reference and the CUDA path; ``backend`` picks one. They exist because at our sizes
+(10x10 grids, batch 100) a CPU training step is dominated by the overhead of many small tensor ops and
+their autograd nodes, not by arithmetic: fused, one training step takes ~9 ms instead of ~17 ms
+(``benchmarks/bench_models.py``).
+
+* ``vi_forward``/``vi_backward``/``cell_kernels``: ``value_iteration`` (its docstring has the maths and
+  the summation-by-parts backward). Per iteration one pass over the cells instead of 6-10 ops.
+* ``filter_forward``/``filter_backward``: ``belief_filter.filter_beliefs`` over a BPTT block.
+* ``distinct_patch_rows``: ``patches.distinct_patches`` with a hash table instead of a sort.
+
+Layout is cell-major: (..., P, B) with the batch lane b innermost, so LLVM vectorises every lane loop;
+those loops have no branches (a fused loop with the max inside does not vectorise and is ~10x slower).
+Out-of-grid taps read a zero row P; ``nb`` (9, P) int64 is ``transition.neighbour_index`` (P = outside).
+TransNet's per-cell kernels are materialised (``cell_kernels``, (A, 9, P, B)) and streamed: gathering a
+lane's kernel from the small table inside the loop is ~3x slower.
+
+Determinism: sequential loops compiled without fast-math, so the same inputs give the same bits on a
+given machine. Sums run in a fixed order, not the tensor path's (GEMMs, pairwise sums): the two agree to
+rounding, not bitwise. Ties go to the first maximal action (``torch.max(dim)``); a NaN Q value
+propagates to V (``torch.amax``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def cell_kernels(table, classes):  # pragma: no cover - compiled
+    """table (C, A, 9), classes (P, L) -> (A, 9, P, L): the kernel each cell uses for each action (L = B, or 1
+    when every lane has the same map)."""
+    num_actions = table.shape[1]
+    cells, batch = classes.shape
+    kern = np.empty((num_actions, 9, cells, batch), table.dtype)
+    for a in range(num_actions):
+        for n in range(9):
+            tab = table[:, a, n]
+            for p in range(cells):
+                cls = classes[p]
+                out = kern[a, n, p]
+                for b in range(batch):
+                    out[b] = tab[cls[b]]
+    return kern
+
+
+@njit(cache=True, nogil=True)
+def vi_forward(reward, table, kern, nb, k, values, best, q_out):  # pragma: no cover - compiled
+    """Q_K into ``q_out`` (A, P, B), and V_it into values[it % len(values)] for it = 1..K-1 (pass K rows to
+    keep them all, 2 to ping-pong), the first maximal action into best[it - 1] (pass 0 rows to skip).
+    ``kern`` (A, 9, P or 1, B or 1): the kernels, per cell and lane, broadcast where a dimension is 1 (QMDP-Net:
+    (A, 9, 1, 1); TransNet on one map for the whole batch: (A, 9, P, 1), which needs no per-lane loads).
+    """
+    num_actions, cells, batch = reward.shape
+    keep = best.shape[0] > 0
+    per_lane, per_cell = kern.shape[3] > 1, kern.shape[2] > 1
+    nvals = values.shape[0]
+    qa = np.empty(batch, reward.dtype)  # Q_it(a, p, .) of the action in hand
+    vm = np.empty(batch, reward.dtype)  # running max over the actions so far
+    am = np.empty(batch, np.int8)  # and its first argmax
+    for it in range(1, k + 1):
+        src = values[(it - 1) % nvals]
+        last = it == k
+        for p in range(cells):
+            r0, r1, r2, r3, r4, r5, r6, r7, r8 = (nb[0, p], nb[1, p], nb[2, p], nb[3, p], nb[4, p], nb[5, p],
+                                                  nb[6, p], nb[7, p], nb[8, p])
+            s0, s1, s2, s3, s4, s5, s6, s7, s8 = (src[r0], src[r1], src[r2], src[r3], src[r4], src[r5], src[r6],
+                                                  src[r7], src[r8])
+            for a in range(num_actions):
+                rew = reward[a, p]
+                if it == 1:  # V_0 = 0: Q_1 = R
+                    for b in range(batch):
+                        qa[b] = rew[b]
+                elif per_lane:
+                    ka = kern[a]
+                    t0, t1, t2, t3, t4, t5, t6, t7, t8 = (ka[0, p], ka[1, p], ka[2, p], ka[3, p], ka[4, p], ka[5, p],
+                                                          ka[6, p], ka[7, p], ka[8, p])
+                    for b in range(batch):
+                        qa[b] = (rew[b] + t0[b] * s0[b] + t1[b] * s1[b] + t2[b] * s2[b] + t3[b] * s3[b]
+                                 + t4[b] * s4[b] + t5[b] * s5[b] + t6[b] * s6[b] + t7[b] * s7[b] + t8[b] * s8[b])
+                else:
+                    ka, pk = kern[a], p if per_cell else 0
+                    k0, k1, k2, k3, k4, k5, k6, k7, k8 = (ka[0, pk, 0], ka[1, pk, 0], ka[2, pk, 0], ka[3, pk, 0],
+                                                          ka[4, pk, 0], ka[5, pk, 0], ka[6, pk, 0], ka[7, pk, 0],
+                                                          ka[8, pk, 0])
+                    for b in range(batch):
+                        qa[b] = (rew[b] + k0 * s0[b] + k1 * s1[b] + k2 * s2[b] + k3 * s3[b] + k4 * s4[b]
+                                 + k5 * s5[b] + k6 * s6[b] + k7 * s7[b] + k8 * s8[b])
+                if last:
+                    out = q_out[a, p]
+                    for b in range(batch):
+                        out[b] = qa[b]
+                elif a == 0:
+                    for b in range(batch):
+                        vm[b] = qa[b]
+                        am[b] = 0
+                else:
+                    for b in range(batch):
+                        x = qa[b]
+                        m = vm[b]
+                        take = (x > m) | (x != x)  # strictly greater keeps the first maximum; NaN wins
+                        vm[b] = x if take else m
+                        am[b] = a if take else am[b]
+            if not last:
+                dst = values[it % nvals, p]
+                for b in range(batch):
+                    dst[b] = vm[b]
+                if keep:
+                    arg = best[it - 1, p]
+                    for b in range(batch):
+                        arg[b] = am[b]
+
+
+@njit(cache=True, nogil=True)
+def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, grad_table):  # pragma: no cover
+    """grad_q (A, P, B) = dL/dQ_K -> grad_reward (A, P, B) (written) and grad_table (C, A, 9) (added to,
+    pass zeros). ``values`` (K, P+1, B) and ``best`` (K-1, P, B) as ``vi_forward`` wrote them (all rows
+    kept); ``kern`` and ``classes`` as given to it (classes all 0 for QMDP-Net).
+
+    For k < K, dQ_k = onehot(best_k) dV_k, so dV_{k-1} = fold(K_{best_k} dV_k) and a lane's R and table
+    gradients are filed under the action it used at k. That action rarely changes from one iteration to
+    the next, so each lane sums them (acc_r, acc_t) while it stays the same, and files the sums when it
+    changes (an "event") and once at the end. ``kbest`` holds each lane's kernel for its current action
+    and is rewritten at events only.
+    """
+    num_actions, cells, batch = grad_q.shape
+    k = values.shape[0]
+    per_lane, per_cell = kern.shape[3] > 1, kern.shape[2] > 1
+    for a in range(num_actions):
+        for p in range(cells):
+            for b in range(batch):
+                grad_reward[a, p, b] = grad_q[a, p, b]
+    if k == 1:  # Q_1 = R: no kernel involved
+        return
+    dtype = grad_q.dtype
+    dv = np.zeros((cells + 1, batch), dtype)  # dL/dV_it; row P collects the out-of-grid taps (ignored)
+    dv_prev = np.zeros((cells + 1, batch), dtype)
+    acc_r = np.zeros((cells, batch), dtype)
+    acc_t = np.zeros((9, cells, batch), dtype)
+    kbest = np.empty((9, cells, batch), dtype)
+
+    # step K: the incoming gradient is dense over the actions
+    last_v = values[k - 1]
+    for p in range(cells):
+        for a in range(num_actions):
+            g_row = grad_q[a, p]
+            for n in range(9):
+                d_row = dv[nb[n, p]]
+                if per_lane:
+                    k_row = kern[a, n, p]
+                    for b in range(batch):
+                        d_row[b] += k_row[b] * g_row[b]
+                else:
+                    kn = kern[a, n, p if per_cell else 0, 0]
+                    for b in range(batch):
+                        d_row[b] += kn * g_row[b]
+        # table gradient: each lane adds to 45 different entries in turn, so the adds pipeline
+        cls = classes[p]
+        for b in range(batch):
+            c = cls[b]
+            for a in range(num_actions):
+                g = grad_q[a, p, b]
+                for n in range(9):
+                    grad_table[c, a, n] += last_v[nb[n, p], b] * g
+
+    for p in range(cells):
+        for b in range(batch):
+            c, a = classes[p, b], best[k - 2, p, b]
+            for n in range(9):
+                kbest[n, p, b] = table[c, a, n]
+    for it in range(k - 1, 0, -1):
+        now = best[it - 1]  # best_it
+        if it < k - 1:  # runs that end here are filed under the action they used, best_{it+1}
+            before = best[it]
+            for p in range(cells):
+                for b in range(batch):
+                    if now[p, b] != before[p, b]:
+                        c, old, new = classes[p, b], before[p, b], now[p, b]
+                        grad_reward[old, p, b] += acc_r[p, b]
+                        acc_r[p, b] = 0
+                        for n in range(9):
+                            grad_table[c, old, n] += acc_t[n, p, b]
+                            acc_t[n, p, b] = 0
+                            kbest[n, p, b] = table[c, new, n]
+        for p in range(cells):
+            for b in range(batch):
+                acc_r[p, b] += dv[p, b]
+        if it == 1:  # V_0 = 0: no kernel gradient and nothing further back
+            break
+        prev = values[it - 1]
+        dv_prev[:] = 0
+        for p in range(cells):
+            g_row = dv[p]
+            for n in range(9):
+                row = nb[n, p]
+                v_row, d_row, acc_row, k_row = prev[row], dv_prev[row], acc_t[n, p], kbest[n, p]
+                for b in range(batch):
+                    g = g_row[b]
+                    acc_row[b] += v_row[b] * g
+                    d_row[b] += k_row[b] * g
+        dv, dv_prev = dv_prev, dv
+
+    for p in range(cells):  # the runs still open used best_1 (acc_t: best_2, which an event at 1 filed)
+        for b in range(batch):
+            c, a = classes[p, b], best[0, p, b]
+            grad_reward[a, p, b] += acc_r[p, b]
+            for n in range(9):
+                grad_table[c, a, n] += acc_t[n, p, b]
+
+
+# -- belief filter ---------------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def _columns(classes, act, num_actions, out):  # pragma: no cover - compiled
+    """out (P+1, B) int32 = classes * A + act: each lane's column of the flat (9, C*A) kernel table."""
+    rows, batch = classes.shape
+    for p in range(rows):
+        cls, o = classes[p], out[p]
+        for b in range(batch):
+            o[b] = cls[b] * num_actions + act[b]
+
+
+@njit(cache=True, nogil=True)
+def filter_forward(flat, num_actions, classes, nb, actions, z_obs, beliefs, exact, pred, sums):  # pragma: no cover
+    """T belief updates: b_t = normalise(f_T^F(b_{t-1})[a_t] * Z_t) with normalise(w) = w / (sum(w) + 1e-8).
+
+    flat (9, C*A): the kernel table, tap first, column c*A + a; classes (P+1, B) int64 (row P: 0); actions
+    (T, B) int64; z_obs (T, P, B) = Z_t; beliefs (T+1, P+1, B) with b_0 in row 0 and row P zero -> b_1..b_T
+    written into rows 1..T. Also written, for the backward: pred (T, P, B) = f_T^F(b_{t-1})[a_t], sums (T, B).
+
+    A cell's tap-n weight is table[c, a_t, n] with c the class of the cell itself (paper-literal) or, with
+    ``exact``, of the source cell nb(n, p). Each lane looks it up in the small table (a gather by column):
+    each weight is used once, so materialising them (9 per cell and step) would only add memory traffic,
+    which dominates on large maps.
+    """
+    steps = actions.shape[0]
+    cells, batch = z_obs.shape[1], z_obs.shape[2]
+    acc = np.empty(batch, z_obs.dtype)
+    total = np.empty(batch, np.float64)
+    col = np.empty((cells + 1, batch), np.int32)
+    for t in range(steps):
+        prev, cur = beliefs[t], beliefs[t + 1]
+        _columns(classes, actions[t], num_actions, col)
+        total[:] = 0
+        for p in range(cells):
+            acc[:] = 0
+            for n in range(9):
+                row = nb[n, p]
+                c_row, v_row, tab = (col[row] if exact else col[p]), prev[row], flat[n]
+                for b in range(batch):
+                    acc[b] += tab[c_row[b]] * v_row[b]
+            pred_row, z_row, w_row = pred[t, p], z_obs[t, p], cur[p]
+            for b in range(batch):
+                pred_row[b] = acc[b]
+                w_row[b] = acc[b] * z_row[b]
+                total[b] += w_row[b]
+        for b in range(batch):
+            sums[t, b] = total[b] + 1e-8
+        for p in range(cells):
+            w_row = cur[p]
+            for b in range(batch):
+                w_row[b] = w_row[b] / sums[t, b]
+
+
+@njit(cache=True, nogil=True)
+def filter_backward(grad_beliefs, flat, num_actions, classes, nb, actions, z_obs, beliefs, exact, pred, sums,
+                    grad_flat, grad_z, grad_b0):  # pragma: no cover
+    """Backward of ``filter_forward``: grad_beliefs (T, P, B) = dL/db_1..b_T -> grad_flat (9, C*A) (added to,
+    pass zeros), grad_z (T, P, B) and grad_b0 (P+1, B) (written; row P is scratch)."""
+    steps = actions.shape[0]
+    cells, batch = z_obs.shape[1], z_obs.shape[2]
+    dtype = z_obs.dtype
+    carried = np.zeros((cells + 1, batch), dtype)  # dL/db_t from step t+1 (row P: scratch)
+    g = np.empty((cells, batch), dtype)
+    du = np.empty((cells, batch), dtype)
+    dot = np.empty(batch, np.float64)
+    col = np.empty((cells + 1, batch), np.int32)
+    for t in range(steps - 1, -1, -1):
+        cur, prev = beliefs[t + 1], beliefs[t]
+        _columns(classes, actions[t], num_actions, col)
+        # b_t = w / s: dL/dw = (G - <G, b_t>) / s, with G = dL/db_t
+        dot[:] = 0
+        for p in range(cells):
+            for b in range(batch):
+                g[p, b] = grad_beliefs[t, p, b] + carried[p, b]
+                dot[b] += g[p, b] * cur[p, b]
+        for p in range(cells):
+            for b in range(batch):
+                dw = (g[p, b] - dot[b]) / sums[t, b]
+                grad_z[t, p, b] = dw * pred[t, p, b]
+                du[p, b] = dw * z_obs[t, p, b]
+        # pred(p) = sum_n flat[n, col] * b_{t-1}(nb(n, p))
+        carried[:] = 0
+        for p in range(cells):
+            du_row = du[p]
+            for n in range(9):
+                row = nb[n, p]
+                c_row, d_row, tab = (col[row] if exact else col[p]), carried[row], flat[n]
+                for b in range(batch):
+                    d_row[b] += tab[c_row[b]] * du_row[b]
+        for p in range(cells):  # table gradient: 9 different entries per lane in turn, so the adds pipeline
+            for b in range(batch):
+                d = du[p, b]
+                for n in range(9):
+                    row = nb[n, p]
+                    grad_flat[n, col[row, b] if exact else col[p, b]] += prev[row, b] * d
+    for p in range(cells + 1):
+        for b in range(batch):
+            grad_b0[p, b] = carried[p, b]
+
+
+# -- distinct input patches ------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def distinct_patch_rows(x):  # pragma: no cover - compiled
+    """x (B, C, H, W) -> (ok, patches (U, C*9), inverse (B, H*W)) as ``patches.distinct_patches``: the
+    distinct zero-padded 3x3 patches, sorted by their key (digits in base max+1, column c*9 + n the
+    (c*9 + n)-th digit), as ``torch.unique`` sorts them. ok is False (and the arrays empty) when x is not
+    made of small non-negative integers; the caller then falls back to one row per cell."""
+    batch, channels, height, width = x.shape
+    cells, columns = height * width, channels * 9
+    hi = 0.0
+    for v in x.ravel():
+        if not (v >= 0 and v == np.floor(v)):  # also catches NaN
+            return False, np.empty((0, columns), x.dtype), np.empty((0, cells), np.int64)
+        hi = max(hi, v)
+    base = int(hi) + 1
+    if columns * np.log2(base) >= 62:
+        return False, np.empty((0, columns), x.dtype), np.empty((0, cells), np.int64)
+    weights = np.empty(columns, np.int64)
+    weights[0] = 1
+    for j in range(1, columns):
+        weights[j] = weights[j - 1] * base
+    keys = np.zeros(batch * cells, np.int64)
+    for bi in range(batch):
+        for c in range(channels):
+            for n in range(9):
+                du, dv, w = n // 3 - 1, n % 3 - 1, weights[c * 9 + n]
+                for i in range(max(0, -du), min(height, height - du)):
+                    for j in range(max(0, -dv), min(width, width - dv)):
+                        keys[bi * cells + i * width + j] += np.int64(x[bi, c, i + du, j + dv]) * w
+    # distinct keys by open addressing (multiplicative hash), then sorted
+    size = 2
+    while size < 2 * keys.size:
+        size *= 2
+    slot_key = np.empty(size, np.int64)
+    slot_id = np.full(size, -1, np.int64)
+    seen = np.empty(keys.size, np.int64)  # distinct keys in order of first appearance
+    ids = np.empty(keys.size, np.int64)
+    count = 0
+    for i in range(keys.size):
+        key = keys[i]
+        h = (key * np.int64(-7046029254386353131)) & (size - 1)
+        while slot_id[h] >= 0 and slot_key[h] != key:
+            h = (h + 1) & (size - 1)
+        if slot_id[h] < 0:
+            slot_id[h], slot_key[h], seen[count] = count, key, key
+            count += 1
+        ids[i] = slot_id[h]
+    order = np.argsort(seen[:count])
+    rank = np.empty(count, np.int64)
+    for r in range(count):
+        rank[order[r]] = r
+    inverse = np.empty(keys.size, np.int64)
+    for i in range(keys.size):
+        inverse[i] = rank[ids[i]]
+    patches = np.empty((count, columns), x.dtype)
+    for r in range(count):
+        key = seen[order[r]]
+        for j in range(columns):
+            patches[r, j] = key % base
+            key //= base
+    return True, patches, inverse.reshape(batch, cells)
