@@ -176,8 +176,14 @@ def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, gra
         if it < k - 1:  # runs that end here are filed under the action they used, best_{it+1}
             before = best[it]
             for p in range(cells):
+                now_row, before_row = now[p], before[p]
+                differ = 0
+                for b in range(batch):  # branch-free (vectorised) test first: most rows have no event
+                    differ |= now_row[b] ^ before_row[b]
+                if differ == 0:
+                    continue
                 for b in range(batch):
-                    if now[p, b] != before[p, b]:
+                    if now_row[b] != before_row[b]:
                         c, old, new = classes[p, b], before[p, b], now[p, b]
                         grad_reward[old, p, b] += acc_r[p, b]
                         acc_r[p, b] = 0

@@ -43,7 +43,7 @@ class PlanContext:
     except ``filter_kernels`` (shared by the whole batch)."""
 
     q: torch.Tensor  # (B, A, H, W) Q_K of value iteration
-    z: torch.Tensor  # (B, O, H, W) observation model f_Z, normalised over O
+    z: torch.Tensor  # (B, O, H, W) observation model f_Z, normalised over O (may be a strided view)
     classes: torch.Tensor  # (B, H, W) long state class of every cell (all 0 for QMDP-Net)
     filter_kernels: torch.Tensor  # (C, A, 9) belief-filter kernels (softmax over the 9 taps)
 
@@ -182,10 +182,9 @@ class PlannerFilterNet(nn.Module):
         classes = self.transition.classes(image)  # (B, H, W)
         q = value_iteration_cell_major(reward, self.transition.planner_table(), classes.view(batch, cells).t(),
                                        height, width, k)
-        # batch first and contiguous: Q (B, A, H, W) and Z (B, O, H, W), the layouts in which the policy's and the
-        # observation weighting's bmm are fast (a (P, O) @ (O, 1) bmm is ~6x slower than (1, O) @ (O, P))
-        z = z_rows.index_select(0, inverse.view(-1)).view(batch, cells, -1).transpose(1, 2).reshape(batch, -1, height,
-                                                                                                    width)
+        # Z gathered channel-first, (O, B*P), and viewed as (B, O, H, W): the observation weighting is then the fast
+        # bmm shape (1, O) @ (O, P) per episode ((P, O) @ (O, 1) is ~6x slower), with no transposing copy
+        z = z_rows.t().contiguous().index_select(1, inverse.view(-1)).view(-1, batch, height, width).transpose(0, 1)
         return PlanContext(q=q.permute(2, 0, 1).reshape(batch, -1, height, width).contiguous(), z=z, classes=classes,
                            filter_kernels=self.transition.filter_table().contiguous())
 
