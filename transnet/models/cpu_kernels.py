@@ -357,6 +357,7 @@ def distinct_patch_rows(x):  # pragma: no cover - compiled
     slot_key = np.empty(size, np.int64)
     slot_id = np.full(size, -1, np.int64)
     seen = np.empty(keys.size, np.int64)  # distinct keys in order of first appearance
+    first = np.empty(keys.size, np.int64)  # and the cell where each appears first
     ids = np.empty(keys.size, np.int64)
     count = 0
     for i in range(keys.size):
@@ -365,7 +366,7 @@ def distinct_patch_rows(x):  # pragma: no cover - compiled
         while slot_id[h] >= 0 and slot_key[h] != key:
             h = (h + 1) & (size - 1)
         if slot_id[h] < 0:
-            slot_id[h], slot_key[h], seen[count] = count, key, key
+            slot_id[h], slot_key[h], seen[count], first[count] = count, key, key, i
             count += 1
         ids[i] = slot_id[h]
     order = np.argsort(seen[:count])
@@ -375,10 +376,13 @@ def distinct_patch_rows(x):  # pragma: no cover - compiled
     inverse = np.empty(keys.size, np.int64)
     for i in range(keys.size):
         inverse[i] = rank[ids[i]]
-    patches = np.empty((count, columns), x.dtype)
+    patches = np.zeros((count, columns), x.dtype)  # copied from a cell that has the patch (no digit arithmetic)
     for r in range(count):
-        key = seen[order[r]]
-        for j in range(columns):
-            patches[r, j] = key % base
-            key //= base
+        cell = first[order[r]]
+        bi, i, j = cell // cells, (cell % cells) // width, cell % width
+        for c in range(channels):
+            for n in range(9):
+                ii, jj = i + n // 3 - 1, j + n % 3 - 1
+                if 0 <= ii < height and 0 <= jj < width:
+                    patches[r, c * 9 + n] = x[bi, c, ii, jj]
     return True, patches, inverse.reshape(batch, cells)

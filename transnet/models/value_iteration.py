@@ -111,7 +111,9 @@ def _fused_forward(ctx, reward, table, classes, height, width, k, keep):
         kern = kernels.cell_kernels(table_np, np.ascontiguousarray(classes_np[:, :1]))  # (A, 9, P, 1)
     else:
         kern = kernels.cell_kernels(table_np, classes_np)  # (A, 9, P, B)
-    values = np.zeros((k if keep else 2, cells + 1, batch), table_np.dtype)
+    values = np.empty((k if keep else 2, cells + 1, batch), table_np.dtype)
+    values[:, cells] = 0  # the out-of-grid row every tap outside the map reads
+    values[0] = 0  # V_0 (never read: Q_1 = R)
     best = np.zeros((k - 1 if keep else 0, cells, batch), np.int8)
     q_out = torch.empty_like(reward)
     kernels.vi_forward(reward.detach().numpy(), table_np, kern, neighbour_index(height, width, reward.device).numpy(),
