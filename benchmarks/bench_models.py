@@ -2,14 +2,17 @@
 
     python benchmarks/bench_models.py [--threads 1 2] [--steps 30] [--device cpu]
 
-One step = forward over a BPTT block + cross-entropy + backward + ``torch.optim.RMSprop`` step, at
-batch 100, BPTT 4, K = 30 on 10x10 grids (SPEC §5). The reference is TransNet as the paper describes
+One step = forward over a BPTT block + cross-entropy + backward + global-norm clipping + RMSProp step
+(the trainer's ``TF1RMSProp``), at batch 100, BPTT 4, K = 30 on 10x10 grids (SPEC §5). The reference is TransNet as the paper describes
 its implementation [P §3.2]: every cell convolved with all A*|C| kernels (``conv2d``), then masked
 with the class one-hot and summed, with PyTorch's autograd; f_R and f_Z as ``conv2d`` layers. It uses
 our TransNet's weights, and the script checks that it computes the same logits.
 
 Goals (issue "Networks"): QMDP-Net <= 12 ms/step on one thread; TransNet <= 1.3x QMDP-Net;
 TransNet >= 5x faster than conv-then-mask. Figures depend on the machine and its load.
+
+Our networks run their hot loops as fused CPU kernels (``transnet.models.cpu_kernels``); ``--kernels
+tensor`` times the tensor-op path instead (what CUDA runs), ``--kernels both`` times both in one run.
 """
 
 from __future__ import annotations
@@ -28,8 +31,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from transnet.models import ModelConfig, build_model
 from transnet.models.transition import class_map
+from transnet.training.optim import TF1RMSProp, clip_grad_global_norm_
 
 BATCH, STEPS, K, SIZE = 100, 4, 30, 10
+CHUNK = 5  # timed steps per model per turn
 
 
 class ConvThenMaskTransNet(torch.nn.Module):
@@ -93,27 +98,32 @@ def make_batch(device, seed=0):
     return [t.to(device) for t in tensors]
 
 
-def time_training(model, batch, steps, device) -> tuple[list[float], list[float]]:
-    """Wall-clock and process CPU ms of each timed step (CPU time is less sensitive to a busy machine)."""
-    *inputs, labels = batch
-    opt = torch.optim.RMSprop(model.parameters(), lr=1e-3, alpha=0.9, eps=1e-10)
-    times, cpu = [], []
-    for i in range(steps + 3):  # 3 warm-up steps
-        if device.type == "cuda":
+class Timer:
+    """One model's training loop, run in chunks so that several models can take turns (see ``main``)."""
+
+    def __init__(self, model, batch, device):
+        self.model, self.device = model, device
+        *self.inputs, self.labels = batch
+        self.inputs = list(self.inputs)
+        self.opt = TF1RMSProp(model.parameters(), lr=1e-3, decay=0.9, epsilon=1e-10)
+        self.times, self.cpu = [], []
+
+    def step(self, record: bool) -> None:
+        if self.device.type == "cuda":
             torch.cuda.synchronize()
         t0, c0 = time.perf_counter(), time.process_time()
-        logits, belief = model(*inputs)
-        loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1))
-        opt.zero_grad(set_to_none=True)
+        logits, belief = self.model(*self.inputs)
+        loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), self.labels.reshape(-1))
+        self.opt.zero_grad(set_to_none=True)
         loss.backward()
-        opt.step()
-        if device.type == "cuda":
+        clip_grad_global_norm_(self.model.parameters(), 1.0)
+        self.opt.step()
+        if self.device.type == "cuda":
             torch.cuda.synchronize()
-        if i >= 3:
-            times.append((time.perf_counter() - t0) * 1e3)
-            cpu.append((time.process_time() - c0) * 1e3)
-        inputs[-1] = belief  # carry the belief, as training does
-    return times, cpu
+        if record:
+            self.times.append((time.perf_counter() - t0) * 1e3)
+            self.cpu.append((time.process_time() - c0) * 1e3)
+        self.inputs[-1] = belief  # carry the belief, as training does
 
 
 def main() -> None:
@@ -121,6 +131,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--steps", type=int, default=30, help="timed steps per model (after 3 warm-up steps)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--kernels", choices=["fused", "tensor", "both"], default="fused",
+                        help="our networks' CPU kernels: fused (default, what training uses on CPU), tensor ops, or both")
     args = parser.parse_args()
     device = torch.device(args.device)
     batch = make_batch(device)
@@ -136,24 +148,38 @@ def main() -> None:
     print(f"torch {torch.__version__}, {os.cpu_count()} CPUs, load average {load:.1f} (figures are noisy when the "
           f"machine is busy; more threads than free cores makes them much worse)")
     print(f"batch {BATCH}, BPTT {STEPS}, K {K}, grid {SIZE}x{SIZE}, device {device}; ms per training step: "
-          f"wall median [min, max] over {args.steps} steps, and median process CPU ms")
+          f"wall median [min, max] over {args.steps} steps (models taking turns, {CHUNK} steps each), and median "
+          f"process CPU ms")
+    kernel_choices = ["fused", "tensor"] if args.kernels == "both" else [args.kernels]
     for threads in args.threads:
         torch.set_num_threads(threads)
-        models = {
-            "qmdpnet": build_model(ModelConfig(kind="qmdpnet"), seed=0).to(device),
-            "transnet": build_model(ModelConfig(kind="transnet"), seed=0).to(device),
-        }
-        models["conv-then-mask"] = ConvThenMaskTransNet(build_model(ModelConfig(kind="transnet"), seed=0)).to(device)
+        models = {}
+        for choice in kernel_choices:
+            suffix = "" if len(kernel_choices) == 1 else f" ({choice})"
+            models["qmdpnet" + suffix] = (choice, build_model(ModelConfig(kind="qmdpnet"), seed=0).to(device))
+            models["transnet" + suffix] = (choice, build_model(ModelConfig(kind="transnet"), seed=0).to(device))
+        models["conv-then-mask"] = ("tensor", ConvThenMaskTransNet(build_model(ModelConfig(kind="transnet"), seed=0))
+                                    .to(device))
+        # The models take turns, CHUNK steps each (the first of a turn untimed, to warm the caches), so that
+        # all of them meet the same slow and fast phases of a shared machine and their ratios are fair.
+        timers = {name: Timer(model, batch, device) for name, (_, model) in models.items()}
+        for turn in range(-1, -(-args.steps // CHUNK)):  # turn -1: warm-up
+            for name, timer in timers.items():
+                os.environ["TRANSNET_KERNELS"] = models[name][0]
+                for i in range(CHUNK + 1):
+                    timer.step(record=turn >= 0 and i > 0 and len(timer.times) < args.steps)
         medians = {}
-        for name, model in models.items():
-            times, cpu = time_training(model, batch, args.steps, device)
-            medians[name] = statistics.median(times)
-            print(f"  threads {threads}  {name:15s} {medians[name]:7.2f}  [{min(times):.2f}, {max(times):.2f}]"
-                  f"   cpu {statistics.median(cpu):7.2f}")
-        q, t, c = medians["qmdpnet"], medians["transnet"], medians["conv-then-mask"]
-        print(f"  threads {threads}  TransNet / QMDP-Net = {t / q:.2f} (goal <= 1.3); "
-              f"conv-then-mask / TransNet = {c / t:.1f} (goal >= 5)"
-              + (f"; QMDP-Net {q:.1f} ms (goal <= 12)" if threads == 1 else ""))
+        for name, timer in timers.items():
+            medians[name] = statistics.median(timer.times)
+            print(f"  threads {threads}  {name:20s} {medians[name]:7.2f}  [{min(timer.times):.2f}, "
+                  f"{max(timer.times):.2f}]   cpu {statistics.median(timer.cpu):7.2f}")
+        c = medians["conv-then-mask"]
+        for choice in kernel_choices:
+            suffix = "" if len(kernel_choices) == 1 else f" ({choice})"
+            q, t = medians["qmdpnet" + suffix], medians["transnet" + suffix]
+            print(f"  threads {threads}{suffix}  TransNet / QMDP-Net = {t / q:.2f} (goal <= 1.3); "
+                  f"conv-then-mask / TransNet = {c / t:.1f} (goal >= 5)"
+                  + (f"; QMDP-Net {q:.1f} ms (goal <= 12)" if threads == 1 else ""))
 
 
 if __name__ == "__main__":
