@@ -2,7 +2,7 @@
 
 Value iteration, the belief filter and the distinct-patch search each exist twice: as tensor ops
 (any device; the reference the fused kernels are tested against) and as fused CPU loops in
-``cpu_kernels`` (numba; about 4x faster on CPU at our sizes). They compute the same function to
+``cpu_kernels`` (numba; value iteration is ~4x faster on CPU at our sizes, a training step ~2x). They compute the same function to
 rounding, not bitwise. ``auto`` (the default) takes the fused kernels for CPU float32/float64 tensors
 and the tensor ops otherwise (CUDA). ``$TRANSNET_KERNELS`` (auto | fused | tensor) overrides the
 default, e.g. to time or cross-check the two.

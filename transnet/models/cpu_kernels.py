@@ -3,8 +3,8 @@
 Each computes the same function (and gradient) as a tensor-op path elsewhere in ``transnet.models``,
 which stays the reference and the CUDA path; ``backend`` picks one. They exist because at our sizes
 (10x10 grids, batch 100) a CPU training step is dominated by the overhead of many small tensor ops and
-their autograd nodes, not by arithmetic: fused, one training step takes ~9 ms instead of ~17 ms
-(``benchmarks/bench_models.py``).
+their autograd nodes, not by arithmetic: fused, a training step takes about half the time
+(``benchmarks/bench_models.py --kernels both``).
 
 * ``vi_forward``/``vi_backward``/``cell_kernels``: ``value_iteration`` (its docstring has the maths and
   the summation-by-parts backward). Per iteration one pass over the cells instead of 6-10 ops.
@@ -14,8 +14,11 @@ their autograd nodes, not by arithmetic: fused, one training step takes ~9 ms in
 Layout is cell-major: (..., P, B) with the batch lane b innermost, so LLVM vectorises every lane loop;
 those loops have no branches (a fused loop with the max inside does not vectorise and is ~10x slower).
 Out-of-grid taps read a zero row P; ``nb`` (9, P) int64 is ``transition.neighbour_index`` (P = outside).
-TransNet's per-cell kernels are materialised (``cell_kernels``, (A, 9, P, B)) and streamed: gathering a
-lane's kernel from the small table inside the loop is ~3x slower.
+In value iteration TransNet's per-cell kernels are materialised (``cell_kernels``, (A, 9, P, B), or
+(A, 9, P, 1) when the whole batch has one map) and streamed, since each is used K times: gathering a
+lane's kernel from the small table inside the loop is ~3x slower. The filter uses each weight once, so it
+gathers them from the table instead (materialising them only adds memory traffic, ~90 MB a step on the
+Hospital map).
 
 Determinism: sequential loops compiled without fast-math, so the same inputs give the same bits on a
 given machine. Sums run in a fixed order, not the tensor path's (GEMMs, pairwise sums): the two agree to
