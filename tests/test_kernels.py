@@ -179,3 +179,20 @@ def test_backend_choice_is_checked(monkeypatch):
     assert not kernel_backend.use_fused(x.to(torch.float16))  # auto falls back to tensor ops
     with pytest.raises(ValueError, match="one dtype"):
         kernel_backend.use_fused(x, x.double(), choice="fused")
+
+
+def test_without_numba_the_tensor_ops_run_with_one_warning(monkeypatch):
+    import sys
+
+    import transnet.models
+    monkeypatch.setattr(kernel_backend, "_KERNELS", None)
+    monkeypatch.setitem(sys.modules, "transnet.models.cpu_kernels", None)  # makes the import fail
+    monkeypatch.delattr(transnet.models, "cpu_kernels", raising=False)
+    x = torch.zeros(2, 3)
+    with pytest.warns(UserWarning, match="numba is not available"):
+        assert not kernel_backend.use_fused(x)
+    assert not kernel_backend.use_fused(x)  # remembered: no second import attempt
+    with pytest.raises(ValueError, match="needs numba"):
+        kernel_backend.use_fused(x, choice="fused")
+    table, classes, b0, actions, z_obs = filter_inputs(16, seed=1)
+    assert filter_beliefs(table, classes, b0, actions, z_obs).shape == (3, 4, 5, 6)  # tensor ops
