@@ -201,7 +201,7 @@ class PlannerFilterNet(nn.Module):
 
     def policy(self, ctx: PlanContext, belief: torch.Tensor) -> torch.Tensor:
         """belief (B, H, W) -> action logits (B, A) (no softmax)."""
-        q = (ctx.q * belief.unsqueeze(1)).sum((2, 3))  # (B, A); mul + sum for a cheap backward (see belief_step)
+        q = (ctx.q * belief.unsqueeze(1)).sum((2, 3))  # (B, A); mul + sum: bmm's backward at this shape is slow
         return self.f_pi(q)
 
     def forward(self, image: torch.Tensor, goal: torch.Tensor, b0: torch.Tensor, isstart: torch.Tensor,
@@ -220,7 +220,7 @@ class PlannerFilterNet(nn.Module):
         start = isstart.to(torch.bool).view(-1, 1, 1)
         b = torch.where(start, b0.to(dtype), belief.detach().to(dtype))
         # what does not depend on the belief is done for all T steps at once (fewer, larger ops; same values
-        # as belief_step/policy step by step): the observation weights Z_o and, after the loop, the policy
+        # as belief_step/policy step by step): the observation weights Z_o before the filter, the policy after it
         w_obs = self.f_o(obs.reshape(batch * steps, -1).to(dtype)).view(batch, steps, -1)  # (B, T, O)
         z_obs = torch.bmm(w_obs, ctx.z.view(batch, w_obs.shape[2], -1)).view(batch, steps, height, width)  # Z_o
         beliefs = filter_beliefs(ctx.filter_kernels, ctx.classes, b, actions, z_obs, exact=self.cfg.exact_belief)
