@@ -12,15 +12,18 @@ from transnet.models.belief_filter import filter_beliefs
 from transnet.models.patches import distinct_patches, patch_columns
 from transnet.models.transition import class_map
 from transnet.models.value_iteration import value_iteration
+from test_models import random_maps  # tests/ is on sys.path (pytest prepends a test file's directory)
 
 torch.set_num_threads(1)
 
 
-def random_maps(batch, height, width, seed, p=0.3):
-    g = torch.Generator().manual_seed(seed)
-    maps = (torch.rand(batch, height, width, generator=g) < p).double()
-    maps[:, 0, :] = maps[:, -1, :] = maps[:, :, 0] = maps[:, :, -1] = 1
-    return maps
+def vi_both_backends(reward, table, classes, k, upstream):
+    """{backend: (Q_K, dL/dreward, dL/dtable)} for the fused kernels and the tensor ops."""
+    out = {}
+    for backend in ("fused", "tensor"):
+        q = value_iteration(reward, table, classes, k, backend)
+        out[backend] = (q, *torch.autograd.grad(q, (reward, table), upstream))
+    return out
 
 
 def filter_inputs(num_classes, seed, batch=3, height=5, width=6, steps=4, dtype=torch.float64):
@@ -46,11 +49,7 @@ def test_fused_value_iteration_matches_tensor_ops_at_training_size(num_classes):
     table = torch.softmax(torch.randn(num_classes, 5, 9, generator=g), -1).requires_grad_()
     classes = (class_map(random_maps(20, 10, 10, seed=3).float(), 1) if num_classes > 1
                else torch.zeros(20, 10, 10, dtype=torch.long))
-    upstream = torch.randn(20, 5, 10, 10, generator=g)
-    out = {}
-    for backend in ("fused", "tensor"):
-        q = value_iteration(reward, table, classes, 30, backend)
-        out[backend] = (q, *torch.autograd.grad(q, (reward, table), upstream))
+    out = vi_both_backends(reward, table, classes, 30, torch.randn(20, 5, 10, 10, generator=g))
     # float32 sums of ~10^5 terms in different orders (the table gradient): agree to ~1e-4 relative
     for fused, tensor in zip(out["fused"], out["tensor"]):
         torch.testing.assert_close(fused, tensor, rtol=3e-4, atol=1e-4)
@@ -62,11 +61,7 @@ def test_fused_value_iteration_on_one_map_for_the_whole_batch():
     reward = torch.randn(4, 5, 6, 7, generator=g, dtype=torch.float64).requires_grad_()
     table = torch.softmax(torch.randn(16, 5, 9, generator=g, dtype=torch.float64), -1).requires_grad_()
     classes = class_map(random_maps(1, 6, 7, seed=4), 1).expand(4, 6, 7)
-    upstream = torch.randn(4, 5, 6, 7, generator=g, dtype=torch.float64)
-    out = {}
-    for backend in ("fused", "tensor"):
-        q = value_iteration(reward, table, classes, 12, backend)
-        out[backend] = (q, *torch.autograd.grad(q, (reward, table), upstream))
+    out = vi_both_backends(reward, table, classes, 12, torch.randn(4, 5, 6, 7, generator=g, dtype=torch.float64))
     for fused, tensor in zip(out["fused"], out["tensor"]):
         torch.testing.assert_close(fused, tensor, rtol=1e-12, atol=1e-12)
 

@@ -51,7 +51,7 @@ def cell_kernels(table, classes):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def vi_forward(reward, table, kern, nb, k, values, best, q_out):  # pragma: no cover - compiled
+def vi_forward(reward, kern, nb, k, values, best, q_out):  # pragma: no cover - compiled
     """Q_K into ``q_out`` (A, P, B), and V_it into values[it % len(values)] for it = 1..K-1 (pass K rows to
     keep them all, 2 to ping-pong), the first maximal action into best[it - 1] (pass 0 rows to skip).
     ``kern`` (A, 9, P or 1, B or 1): the kernels, per cell and lane, broadcast where a dimension is 1 (QMDP-Net:

@@ -116,8 +116,8 @@ def _fused_forward(ctx, reward, table, classes, height, width, k, keep):
     values[0] = 0  # V_0 (never read: Q_1 = R)
     best = np.zeros((k - 1 if keep else 0, cells, batch), np.int8)
     q_out = torch.empty_like(reward)
-    kernels.vi_forward(reward.detach().numpy(), table_np, kern, neighbour_index(height, width, reward.device).numpy(),
-                      k, values, best, q_out.numpy())
+    kernels.vi_forward(reward.detach().numpy(), kern, neighbour_index(height, width, reward.device).numpy(), k, values,
+                       best, q_out.numpy())
     if keep:
         ctx.fused_state = (table_np, kern, classes_np, values, best, height, width)
     return q_out
@@ -130,8 +130,8 @@ def _fused_backward(ctx, grad_q):
     grad_reward = torch.empty_like(grad_q)
     grad_table = torch.zeros(table_np.shape, dtype=grad_q.dtype)
     cpu_kernels().vi_backward(grad_q.numpy(), table_np, kern, classes_np,
-                                 neighbour_index(height, width, grad_q.device).numpy(), values, best,
-                                 grad_reward.numpy(), grad_table.numpy())
+                              neighbour_index(height, width, grad_q.device).numpy(), values, best, grad_reward.numpy(),
+                              grad_table.numpy())
     return grad_reward, grad_table
 
 
