@@ -16,6 +16,7 @@ rule train_policy:
         batch_size=config["train"]["batch_size"],
         device=config["device"],
         exact_belief=flag(config["train"]["exact_belief"], "--exact-belief"),
+        curriculum=lambda wc: ",".join(str(x) for x in config["train"]["curriculum"][wc.model]),
     log:
         f"{LOGS}/train/{{domain}}/{{model}}/n{{ntraj}}/s{{seed}}.log",
     benchmark:
@@ -31,5 +32,6 @@ rule train_policy:
         "python -m transnet train --data {input.data} --model {wildcards.model} --out-dir {params.out_dir}"
         " --seed {wildcards.seed} --threads {threads} --device {params.device}"
         " --max-epochs {params.max_epochs} --snapshot-every {params.snapshot_every} --batch-size {params.batch_size}"
+        " --curriculum {params.curriculum}"
         " {params.exact_belief}"
         " > {log} 2>&1"

@@ -20,6 +20,20 @@ $defs:
       qmdpnet: {type: integer, minimum: 1}
       transnet: {type: integer, minimum: 1}
 
+  curriculum:
+    description: Trajectory-length limits of the training stages, e.g. [4, 100] (QN README's two-stage recipe) or [100] (one stage, nothing truncated).
+    type: array
+    minItems: 1
+    items: {type: integer, minimum: 1}
+
+  curriculum_by_model:
+    type: object
+    additionalProperties: false
+    required: [qmdpnet, transnet]
+    properties:
+      qmdpnet: {$ref: "#/$defs/curriculum"}
+      transnet: {$ref: "#/$defs/curriculum"}
+
 properties:
   run:
     description: Name of this configuration; every output lives under results/{run}/ so configs never collide.
@@ -161,6 +175,10 @@ properties:
         propertyNames: {$ref: "#/$defs/domain"}
         additionalProperties: {$ref: "#/$defs/epochs_by_model"}
         default: {dynmaze_v2: {qmdpnet: 250, transnet: 50}}
+      curriculum:
+        description: "Training stages per model (SPEC Q4; the recipe decision and its evidence: docs/training.md). [100] = one stage; [4, 100] = QN README's curriculum, epochs counted cumulatively."
+        $ref: "#/$defs/curriculum_by_model"
+        default: {qmdpnet: [100], transnet: [100]}
       batch_size:
         description: BPTT streams per batch (QN 100). Tiny configs need fewer, since an epoch needs at least one batch of 4-step blocks.
         type: integer
