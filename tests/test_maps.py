@@ -1,5 +1,6 @@
 """Map ingestion (transnet.maps): synthetic LIDAR images with known walls, checksum/corrupt-file refusal,
-download from a local HTTP server, spec validation, and the three real maps (needs ../shared)."""
+download from a local HTTP server, spec validation, map agreement (IoU after the best shift), and the real
+maps (needs ../shared): our ingestions and the authors' cell maps."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from PIL import Image
 from transnet.cli import main
 from transnet.errors import TransnetError
 from transnet.io import load_npz, meta_of
+from transnet.maps.agreement import agreement, load_grid, shifted
 from transnet.maps.ingest import block_counts, cell_edges, grid_sha256, grid_stats, ingest_array
 from transnet.maps.spec import load_spec, spec_from_dict
 
@@ -300,11 +302,68 @@ def test_spec_not_json(tmp_path):
         load_spec(path)
 
 
+# --- map agreement ----------------------------------------------------------------------------------------
+
+def random_grid(shape=(30, 40), seed=0) -> np.ndarray:
+    g = (np.random.default_rng(seed).random(shape) < 0.35).astype(np.uint8)
+    g[[0, -1], :] = 1
+    g[:, [0, -1]] = 1
+    return g
+
+
+def test_agreement_finds_a_known_shift():
+    a = random_grid()
+    b = np.ones_like(a)
+    b[3:-1, 1:-2] = a[1:-3, 2:-1]  # a moved 2 down and 1 left (a's inner cells only, so nothing is lost)
+    a2 = a.copy()
+    a2[-3:, :] = 1  # the rows that fall off b's frame
+    a2[:, :2] = 1
+    ag = agreement(a2, b, max_shift=3)
+    assert ag.iou == 1.0 and ag.shift == (-2, 1) and ag.free_a == ag.free_b == int((a2 == 0).sum())
+    assert ag.iou_zero_shift < 0.6 and ag.a_in_b == ag.b_in_a == 1.0
+    assert agreement(a2, b, max_shift=1).iou < 1.0  # the shift is out of reach
+    assert agreement(b, a2, max_shift=3).shift == (2, -1)  # the other way round
+
+
+def test_agreement_figures_on_a_small_case():
+    a = np.ones((5, 6), np.uint8)
+    a[1:4, 1:5] = 0  # 12 free
+    b = np.ones((5, 6), np.uint8)
+    b[1:4, 1:3] = 0  # 6 free, all inside a's
+    ag = agreement(a, b, max_shift=0)
+    assert (ag.free_a, ag.free_b, ag.iou, ag.a_in_b, ag.b_in_a, ag.shift) == (12, 6, 0.5, 0.5, 1.0, (0, 0))
+    assert agreement(a, a, 2).shift == (0, 0)  # ties go to the smallest shift
+    # different sizes: compared in a common frame, the missing part is obstacle
+    big = np.ones((7, 9), np.uint8)
+    big[1:4, 1:5] = 0
+    assert agreement(a, big, 0).iou == 1.0
+    assert shifted(np.eye(3, dtype=bool), 1, 0)[0].sum() == 0
+    with pytest.raises(TransnetError, match="max shift"):
+        agreement(a, b, -1)
+
+
+def test_map_agreement_cli(tmp_path, capsys):
+    a = random_grid(seed=1)
+    np.savez(tmp_path / "a.npz", grid=a)
+    rgb = np.where((a == 0)[..., None], 255, 0).astype(np.uint8).repeat(3, axis=-1)
+    Image.fromarray(rgb).save(tmp_path / "a.png")  # the authors' format: one pixel per cell, black = obstacle
+    assert np.array_equal(load_grid(tmp_path / "a.png"), a)
+    assert main(["map-agreement", str(tmp_path / "a.npz"), str(tmp_path / "a.png"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["iou"] == 1.0 and out["shift"] == [0, 0] and out["free_a"] == int((a == 0).sum())
+    assert main(["map-agreement", str(tmp_path / "a.npz"), str(tmp_path / "a.png"), "--max-shift", "1"]) == 0
+    assert "free-cell IoU 1.000 at shift (dy, dx) = (+0, +0)" in capsys.readouterr().out
+    assert main(["map-agreement", str(tmp_path / "a.npz"), str(tmp_path / "missing.npz")]) == 2
+    assert "missing.npz: file not found" in capsys.readouterr().err
+
+
 # --- the real maps --------------------------------------------------------------------------------------
 
-# (spec, shape, free cells of this ingestion: a regression value, see docs/maps.md for the authors' counts)
+# (spec, shape, free cells: for our ingestions a regression value, for the authors' maps (*_authors, the
+# Hospital) the counts of SPEC 1.6 / Appendix C; see docs/maps.md)
 REAL = [("intel_lab", (99, 101), 4953), ("fr079", (57, 145), 4020), ("hospital", (104, 193), 5164),
-        ("intel_lab_coarse", (99, 101), 3831)]
+        ("intel_lab_coarse", (99, 101), 3831), ("intel_lab_authors", (99, 101), 3870),
+        ("fr079_authors", (57, 145), 3932)]
 
 
 @pytest.mark.shared
@@ -322,3 +381,26 @@ def test_real_maps(tmp_path, name, shape, free):
     assert meta["free_cells"] == int((grid == 0).sum()) == free
     if name == "hospital":  # SPEC Appendix C
         assert grid_sha256(grid) == "153876a02bf2a9d043b1b5f5957bfe526aae6cb2c288e59723019dfaffbc6a21"
+    if name.endswith("_authors") or name == "hospital":  # the authors' cell maps, one pixel per cell, as is
+        image = load_grid(RADISH / meta["source"]["file"])
+        assert image.shape == shape and np.array_equal(grid, image)
+    if name == "intel_lab_authors":  # SPEC 1.6: 13 components, the largest 3854
+        assert (meta["components"], meta["largest_component"]) == (13, 3854)
+
+
+# Agreement of our ingestions with the authors' maps (docs/maps.md): regression values of the figures there
+AGREEMENT = [("intel_lab", "intel_lab_authors", 0.479, (1, -2)), ("intel_lab_coarse", "intel_lab_authors", 0.527, (0, 1)),
+             ("fr079", "fr079_authors", 0.546, (2, 2))]
+
+
+@pytest.mark.shared
+@pytest.mark.parametrize("ours, authors, iou, shift", AGREEMENT)
+def test_agreement_with_the_authors_maps(tmp_path, ours, authors, iou, shift):
+    if not RADISH.is_dir():
+        pytest.skip(f"{RADISH} absent: the Radish map images are third-party data kept outside the repo")
+    grids = {}
+    for name in (ours, authors):
+        assert cli(REPO / "maps" / "radish" / f"{name}.json", RADISH, tmp_path / f"{name}.npz", None, "--no-download") == 0
+        grids[name] = load_grid(tmp_path / f"{name}.npz")
+    ag = agreement(grids[ours], grids[authors], max_shift=3)
+    assert round(ag.iou, 3) == iou and ag.shift == shift

@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("transnet.training.cli", "train QMDP-Net or TransNet by imitation"),
     "evaluate": ("transnet.evaluation.cli", "evaluate a policy or the expert on a scenario set"),
     "ingest-map": ("transnet.maps.cli", "turn a LIDAR occupancy image into a grid"),
+    "map-agreement": ("transnet.maps.agreement", "free-cell IoU (best small shift) of two grids of one building"),
     "aggregate": ("transnet.tables.cli_aggregate", "collect evaluation summaries into tidy CSVs"),
     "render-tables": ("transnet.tables.cli_render", "render the paper's tables and the comparison"),
     "figures": ("transnet.figures.cli", "draw kernels, learning curves, maze and map figures"),
