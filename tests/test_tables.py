@@ -17,7 +17,7 @@ from transnet.errors import TransnetError
 from transnet.tables.aggregate import (TIDY_COLUMNS, Entry, aggregate, parse_entry, read_tidy, total_epochs,
                                        write_tidy)
 from transnet.tables.compare import Tolerance, compare, summary_counts, to_markdown
-from transnet.tables.layout import LAYOUTS, TABLES, expected_cells
+from transnet.tables.layout import LAYOUTS, TABLES, expected_cells, row_label, table3_row_source
 from transnet.tables.reference import DEFAULT_REFERENCE_DIR, read_reference, read_reference_table, reference_value
 from transnet.tables.render import format_cell, render_comparison_tex, render_table
 
@@ -239,7 +239,9 @@ def test_render_has_the_papers_structure(ref, table, groups, agents, ncols):
     tex = render_table(synthetic_tidy(ref), table, run="unit")
     layout = LAYOUTS[table]
     labels = re.findall(r"\\multirow\{(\d)\}\[2\]\{\*\}\{([^}]*)\}", tex)
-    assert labels == [(str(agents), label) for _, label in layout.rows]
+    assert labels == [(str(agents), row_label(table, d)) for d, _ in layout.rows]
+    if table == "table3":  # the paper's keys are our LIDAR ingestion, except the Hospital (authors' map only)
+        assert labels[0][1] == "Intel Lab 101x99 D (LIDAR ingestion)" and labels[-1][1] == "Hospital 193x104 S (authors' map)"
     lines = table_lines(tex)
     assert len(lines) == groups * agents
     assert all(len(cells) == ncols for cells in lines)
@@ -374,6 +376,66 @@ def test_compare_reduced_table2_sizes_match_by_rank(ref):
     assert "(paper: 2000)" in to_markdown(cmp)
     tex = render_comparison_tex(cmp)
     assert tex.count("\\\\\n") >= len(ref) and "$\\pm$" in tex
+
+
+def both_sources_tidy(ref: pd.DataFrame) -> pd.DataFrame:
+    """Table 3 as `table3.map_source: both` gives it: Intel and 079 on our ingestion (the paper's keys, value + 1)
+    and on the authors' maps (`<map>_authors_<v>`, value + 2); the Hospital once (its only source)."""
+    t3 = synthetic_tidy(ref)
+    t3 = t3[t3["table"] == "table3"]
+    extra = t3[~t3["domain"].str.startswith("hospital")].copy()
+    extra["domain"] = extra["domain"].str.replace(r"_(?=[ds]$)", "_authors_", regex=True)
+    extra["value"] += 1
+    return pd.concat([t3, extra], ignore_index=True)
+
+
+def test_table3_row_source():
+    assert table3_row_source("intel_lab_authors_d") == ("intel_lab_d", "authors")
+    assert table3_row_source("fr079_s") == ("fr079_s", "lidar")
+    assert table3_row_source("hospital_d") == ("hospital_d", "authors")
+    assert table3_row_source("intel_lab_coarse_s") == ("intel_lab_coarse_s", "lidar")
+    assert table3_row_source("grid10_s_n2000") == ("grid10_s_n2000", "")
+    assert row_label("table3", "fr079_authors_s") == "Building 079 145x57 S (authors' map)"
+    assert row_label("table3", "office_authors_d") == "office D (authors' map)"
+
+
+def test_table3_with_both_map_sources_names_each_rows_source(ref):
+    tidy = both_sources_tidy(ref)
+    tex = render_table(tidy, "table3")
+    labels = [label for _, label in re.findall(r"\\multirow\{(\d)\}\[2\]\{\*\}\{([^}]*)\}", tex)]
+    assert labels == ["Intel Lab 101x99 D (LIDAR ingestion)", "Intel Lab 101x99 D (authors' map)",
+                      "Intel Lab 101x99 S (LIDAR ingestion)", "Intel Lab 101x99 S (authors' map)",
+                      "Building 079 145x57 D (LIDAR ingestion)", "Building 079 145x57 D (authors' map)",
+                      "Building 079 145x57 S (LIDAR ingestion)", "Building 079 145x57 S (authors' map)",
+                      "Hospital 193x104 D (authors' map)", "Hospital 193x104 S (authors' map)"]
+    lines = table_lines(tex)
+    assert lines[0][2] == "41.0" and lines[2][2] == "42.0"  # Intel D QMDP-Net SR: paper 40.0, +1 / +2
+    # the comparison: each paper cell of Intel and 079 twice, once per source, both against the paper's row
+    cmp = compare(tidy, ref)
+    t3 = cmp[cmp["table"] == "table3"]
+    assert len(t3) == 36 + 24 and t3["paper"].notna().all()
+    assert sorted(t3.groupby("map_source").size().items()) == [("authors", 36), ("lidar", 24)]
+    authors = t3[t3["domain"] == "intel_lab_authors_d"]
+    assert set(authors["paper_domain"]) == {"intel_lab_d"} and set(authors["map_source"]) == {"authors"}
+    assert list(authors["diff"].round(6)) == [2.0] * 6
+    assert (cmp.loc[cmp["table"] != "table3", "map_source"] == "").all()
+    md = to_markdown(cmp)
+    assert "| Table 3 | Intel Lab 101x99 D (authors' map) | QMDP-Net | sr | 40.0 | 42.0 " in md
+    assert "| Table 3 | Intel Lab 101x99 D (LIDAR ingestion) | QMDP-Net | sr | 40.0 | 41.0 " in md
+    assert "(paper:" not in md
+
+
+def test_table3_authors_only_replaces_the_paper_rows(ref):
+    tidy = both_sources_tidy(ref)
+    tidy = tidy[tidy["domain"].str.contains("authors") | tidy["domain"].str.startswith("hospital")]
+    labels = re.findall(r"\\multirow\{2\}\[2\]\{\*\}\{([^}]*)\}", render_table(tidy, "table3"))
+    assert len(labels) == 6 and all(label.endswith("(authors' map)") for label in labels)
+    cmp = compare(tidy, ref)
+    t3 = cmp[cmp["table"] == "table3"]
+    assert len(t3) == 36 and t3["reproduced"].notna().all() and set(t3["map_source"]) == {"authors"}
+    # nothing reproduced: the paper's rows with dashes and no source
+    empty = render_table(pd.DataFrame(columns=TIDY_COLUMNS), "table3")
+    assert re.findall(r"\\multirow\{2\}\[2\]\{\*\}\{([^}]*)\}", empty) == [l for _, l in LAYOUTS["table3"].rows]
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -15,7 +15,10 @@ one training run each.
 
 Row matching: by key, except Table 2 when the reproduced sizes are not the paper's (reduced
 configs): then the reproduced rows are matched to the paper's by rank of training-set size, and
-``paper_domain`` names the paper row each was compared with.
+``paper_domain`` names the paper row each was compared with. Table 3: every reproduced row is compared
+with the paper's row of its map and variant, whatever the map source (``table3_row_source``), so with
+``table3.map_source: both`` a paper cell has two rows; ``map_source`` names each row's source
+(``lidar`` | ``authors``; empty outside Table 3 and where nothing was reproduced).
 """
 
 from __future__ import annotations
@@ -25,9 +28,10 @@ from dataclasses import dataclass
 
 import pandas as pd
 
-from transnet.tables.layout import LAYOUTS, metric_of, row_label, size_row_trajectories
+from transnet.tables.layout import (LAYOUTS, metric_of, paper_row_label, row_label, size_row_trajectories,
+                                    table3_row_source)
 
-COMPARISON_COLUMNS = ["table", "domain", "paper_domain", "agent", "column", "paper", "reproduced",
+COMPARISON_COLUMNS = ["table", "domain", "paper_domain", "map_source", "agent", "column", "paper", "reproduced",
                       "ci_low", "ci_high", "n", "diff", "tolerance", "within"]
 
 
@@ -67,26 +71,40 @@ def compare(tidy: pd.DataFrame, reference: pd.DataFrame, tolerance: Tolerance = 
     t2_paper = [d for d, _ in LAYOUTS["table2"].rows]
     for d, p in _table2_row_map(t2_repro, t2_paper).items():
         paper_domain_of[("table2", d)] = p
-    repro_of_paper = {(t, p): d for (t, d), p in paper_domain_of.items()}
+    for d in sorted({d for (t, d, _, _) in repro if t == "table3"}):
+        paper_domain_of[("table3", d)] = table3_row_source(d)[0]
+    repro_of_paper: dict[tuple[str, str], list[str]] = {}
+    for (t, d), p in paper_domain_of.items():
+        repro_of_paper.setdefault((t, p), []).append(d)
+    for ds in repro_of_paper.values():  # Table 3: LIDAR ingestion first, then the authors' map
+        ds.sort(key=lambda d: (table3_row_source(d)[1] != "lidar", d))
 
     rows = []
     used = set()
     for r in reference.itertuples(index=False):
-        domain = repro_of_paper.get((r.table, r.domain), r.domain)
-        key = (r.table, domain, r.agent, r.column)
-        used.add(key)
-        rows.append(_row(r.table, domain, r.domain, r.agent, r.column, float(r.value), repro.get(key), tolerance))
+        reproduced = repro_of_paper.get((r.table, r.domain))
+        for domain in reproduced or [r.domain]:
+            key = (r.table, domain, r.agent, r.column)
+            used.add(key)
+            source = _source(r.table, domain) if reproduced else ""
+            rows.append(_row(r.table, domain, r.domain, source, r.agent, r.column, float(r.value), repro.get(key),
+                             tolerance))
     for key, rep in repro.items():  # reproduced cells without a paper counterpart
         if key not in used:
             table, domain, agent, column = key
             paper_domain = paper_domain_of.get((table, domain), "")
-            rows.append(_row(table, domain, paper_domain, agent, column, math.nan, rep, tolerance))
+            rows.append(_row(table, domain, paper_domain, _source(table, domain), agent, column, math.nan, rep,
+                             tolerance))
     df = pd.DataFrame(rows, columns=COMPARISON_COLUMNS)
     df["within"] = df["within"].astype("boolean")
     return df
 
 
-def _row(table, domain, paper_domain, agent, column, paper, rep, tolerance: Tolerance) -> tuple:
+def _source(table: str, domain: str) -> str:
+    return table3_row_source(domain)[1] if table == "table3" else ""
+
+
+def _row(table, domain, paper_domain, source, agent, column, paper, rep, tolerance: Tolerance) -> tuple:
     value = float(rep.value) if rep is not None else math.nan
     lo = float(rep.ci_low) if rep is not None else math.nan
     hi = float(rep.ci_high) if rep is not None else math.nan
@@ -94,7 +112,7 @@ def _row(table, domain, paper_domain, agent, column, paper, rep, tolerance: Tole
     diff = value - paper if math.isfinite(value) and math.isfinite(paper) else math.nan
     limit, rule = tolerance.rule(column, paper)
     within = None if (limit is None or not math.isfinite(diff)) else bool(abs(diff) <= limit + 1e-9)
-    return (table, domain, paper_domain, agent, column, paper, value, lo, hi, n, diff, rule, within)
+    return (table, domain, paper_domain, source, agent, column, paper, value, lo, hi, n, diff, rule, within)
 
 
 def summary_counts(cmp: pd.DataFrame) -> tuple[int, int]:
@@ -135,9 +153,12 @@ def display_rows(cmp: pd.DataFrame, pm: str = "±") -> list[dict[str, str]]:
     """The comparison as display strings (shared by the Markdown and LaTeX forms)."""
     out = []
     for r in cmp.itertuples(index=False):
-        domain = row_label(r.table, r.domain)
-        if r.paper_domain and r.paper_domain != r.domain:
-            domain += f" (paper: {row_label(r.table, r.paper_domain)})"
+        if r.table == "table3":  # the label names the map and variant (= the paper row) and the source
+            domain = row_label(r.table, r.domain) if r.map_source else paper_row_label(r.table, r.domain)
+        else:
+            domain = row_label(r.table, r.domain)
+            if r.paper_domain and r.paper_domain != r.domain:
+                domain += f" (paper: {row_label(r.table, r.paper_domain)})"
         out.append({
             "table": r.table.replace("table", "Table "),
             "domain": domain,

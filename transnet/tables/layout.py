@@ -6,7 +6,10 @@ in the reproduced ``results.csv``:
 
 * ``table``: ``table1`` (main), ``table2`` (Grid S by training-set size), ``table3`` (realistic maps).
 * ``domain``: the row group. Table 1: a domain name (``grid10_d`` ...). Table 2:
-  ``grid10_s_n{trajectories}`` (``grid10_s_n2000`` ...). Table 3: ``{map}_{d|s}`` (``intel_lab_d`` ...).
+  ``grid10_s_n{trajectories}`` (``grid10_s_n2000`` ...). Table 3: ``{map}_{d|s}`` (``intel_lab_d`` ...),
+  where the map also names the grid's source (``table3_row_source``): ``intel_lab_authors_d`` is the
+  authors' cell map, ``intel_lab_d`` our ingestion of the LIDAR rendering; both are the paper's
+  ``intel_lab_d`` row.
 * ``agent``: ``expert`` | ``qmdpnet`` | ``transnet``.
 * ``column``: Table 1: ``conv_{epochs,sr,tl,cr}`` and ``snap_{time,epochs,sr,tl,cr}``;
   Tables 2 and 3: ``sr``, ``tl``, ``cr``.
@@ -75,17 +78,50 @@ def size_row_trajectories(domain_key: str) -> int | None:
     return int(m["ntraj"]) if m else None
 
 
+# Table 3's map sources (config table3.map_source, docs/maps.md). A map "<building>_authors" is the authors'
+# cell map of <building>, the grid the paper used; any other map is our ingestion of a LIDAR rendering,
+# except the buildings whose only source is the authors' map (the Hospital: hospital.json ingests it as is).
+MAP_SOURCES = ("lidar", "authors")
+MAP_SOURCE_LABELS = {"lidar": "LIDAR ingestion", "authors": "authors' map"}
+AUTHORS_SUFFIX = "_authors"
+AUTHORS_ONLY = ("hospital",)
+
+
+def table3_row_source(domain_key: str) -> tuple[str, str]:
+    """A Table 3 row key -> (the paper's row key, map source): ``intel_lab_authors_d`` -> ``("intel_lab_d",
+    "authors")``, ``intel_lab_d`` -> ``("intel_lab_d", "lidar")``, ``hospital_s`` -> ``("hospital_s", "authors")``.
+    A key that is no ``{map}_{d|s}`` comes back unchanged with source ``""``."""
+    m = _MAP_ROW.match(domain_key)
+    if not m:
+        return domain_key, ""
+    name, variant = m["map"], m["variant"]
+    if name.endswith(AUTHORS_SUFFIX) and len(name) > len(AUTHORS_SUFFIX):
+        return f"{name.removesuffix(AUTHORS_SUFFIX)}_{variant}", "authors"
+    return domain_key, "authors" if name in AUTHORS_ONLY else "lidar"
+
+
+def paper_row_label(table: str, domain_key: str) -> str:
+    """The label the paper prints for one of its rows (no map source)."""
+    return dict(LAYOUTS[table].rows).get(domain_key, domain_key)
+
+
 def row_label(table: str, domain_key: str) -> str:
+    """Label of a reproduced row; Table 3's name the map source (``Intel Lab 101x99 D (authors' map)``)."""
+    if table == "table3":
+        paper_key, source = table3_row_source(domain_key)
+        known = dict(LAYOUTS[table].rows)
+        if paper_key in known:
+            base = known[paper_key]
+        else:
+            m = _MAP_ROW.match(paper_key)
+            base = f"{m['map']} {m['variant'].upper()}" if m else domain_key
+        return f"{base} ({MAP_SOURCE_LABELS[source]})" if source else base
     known = dict(LAYOUTS[table].rows)
     if domain_key in known:
         return known[domain_key]
     if table == "table2":
         n = size_row_trajectories(domain_key)
         return str(n) if n is not None else domain_key
-    if table == "table3":
-        m = _MAP_ROW.match(domain_key)
-        if m:
-            return f"{m['map']} {m['variant'].upper()}"
     return domain_key
 
 

@@ -23,7 +23,8 @@ import pandas as pd
 
 from transnet.errors import TransnetError
 from transnet.tables.compare import display_rows, summary_counts
-from transnet.tables.layout import LAYOUTS, TABLES, is_integer_column, row_label, size_row_trajectories
+from transnet.tables.layout import (LAYOUTS, MAP_SOURCES, TABLES, is_integer_column, paper_row_label, row_label,
+                                    size_row_trajectories, table3_row_source)
 
 DEFAULT_TEMPLATES = Path(__file__).resolve().parents[2] / "workflow" / "templates"
 TABLE_TEMPLATES = {"table1": "table1_main.tex.j2", "table2": "table2_set_size.tex.j2",
@@ -55,11 +56,18 @@ def format_cell(value: float, ci_low: float, ci_high: float, n: int, column: str
 
 
 def _table_rows(tidy: pd.DataFrame, table: str) -> list[str]:
-    """Row keys to print: the paper's rows (Table 2: the reproduced sizes if there are any), then extras."""
+    """Row keys to print: the paper's rows (Table 2: the reproduced sizes if there are any), then extras.
+    Table 3: in place of each paper row, the reproduced rows of that map and variant, one per map source
+    (LIDAR ingestion first), or the paper row itself (all ``--``) when none was reproduced."""
     paper = [d for d, _ in LAYOUTS[table].rows]
     present = list(dict.fromkeys(tidy.loc[tidy["table"] == table, "domain"]))
     if table == "table2" and present:
         return sorted(present, key=lambda d: (size_row_trajectories(d) or 0, d))
+    if table == "table3":
+        of_paper = {p: sorted((d for d in present if table3_row_source(d)[0] == p),
+                              key=lambda d: (MAP_SOURCES.index(table3_row_source(d)[1]), d)) for p in paper}
+        rows = [d for p in paper for d in (of_paper[p] or [p])]
+        return rows + [d for d in present if d not in rows]
     return paper + [d for d in present if d not in paper]
 
 
@@ -68,6 +76,7 @@ def table_context(tidy: pd.DataFrame, table: str) -> dict:
     layout = LAYOUTS[table]
     cells = {(r.domain, r.agent, r.column): r for r in tidy[tidy["table"] == table].itertuples(index=False)}
     rows = []
+    present = set(tidy.loc[tidy["table"] == table, "domain"])
     for domain in _table_rows(tidy, table):
         agents = []
         for agent, agent_label in layout.agents:
@@ -80,7 +89,8 @@ def table_context(tidy: pd.DataFrame, table: str) -> dict:
                 r = cells.get((domain, agent, column))
                 texts.append(MISSING if r is None else format_cell(r.value, r.ci_low, r.ci_high, int(r.n), column))
             agents.append({"label": agent_label, "cells": texts})
-        rows.append({"key": domain, "label": latex_escape(row_label(table, domain)), "agents": agents})
+        label = row_label(table, domain) if domain in present else paper_row_label(table, domain)
+        rows.append({"key": domain, "label": latex_escape(label), "agents": agents})
     seeds = int(tidy.loc[tidy["table"] == table, "n"].max()) if (tidy["table"] == table).any() else 0
     return {"rows": rows, "max_seeds": seeds}
 
