@@ -28,7 +28,7 @@ pytestmark = [
 TABLE_SHAPES = {  # file: (row groups, agents per group, cells per line)
     "table1_main.tex": (5, 3, 11),
     "table2_set_size.tex": (3, 2, 5),
-    "table3_realistic.tex": (6, 2, 5),
+    "table3_realistic.tex": (10, 2, 5),  # map_source both: Intel and 079 from both sources, the Hospital once
 }
 NUMBER = re.compile(r"^-?[\d,]+(\.\d)?( \$\\pm\$ [\d,]+(\.\d)?)?$")
 
@@ -68,7 +68,9 @@ def test_smoke_tables_have_the_papers_structure_and_numbers(smoke_tables, name):
 
 def test_smoke_comparison_covers_every_paper_cell(smoke_tables):
     cmp = pd.read_csv(smoke_tables / "comparison.csv")
-    assert cmp["paper"].notna().sum() == 105 + 18 + 36
+    assert cmp["paper"].notna().sum() == 105 + 18 + 36 + 24  # Table 3's Intel and 079 cells once per map source
+    t3 = cmp[cmp["table"] == "table3"]
+    assert sorted(t3.groupby("map_source").size().items()) == [("authors", 36), ("lidar", 24)]
     sr_cr = cmp[cmp["column"].str.endswith(("sr", "cr"))]
     assert sr_cr["reproduced"].notna().all()  # every SR/CR cell was reproduced
     assert set(cmp["within"].dropna().astype(str)) <= {"True", "False"}

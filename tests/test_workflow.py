@@ -30,6 +30,9 @@ MAPS = ("intel_lab", "fr079", "hospital")
 #   Table 2 2 x 2 extra, Table 3 6 x 2.
 PAPER_JOBS = {"ingest_map": 3, "generate_dataset": 6, "generate_scenarios": 11, "train_policy": 14,
               "evaluate_expert": 5, "evaluate_policy": 36, "aggregate_results": 1, "render_tables": 1, "all": 1}
+# table3.map_source both (the smoke config): Intel and 079 twice (LIDAR ingestion and the authors' map), the
+# Hospital once (its only source): 2 more maps, 4 more scenario sets, 4 x 2 more Table 3 evaluations.
+BOTH_JOBS = dict(PAPER_JOBS, ingest_map=5, generate_scenarios=15, evaluate_policy=44)
 
 
 def load_yaml(path: Path) -> dict:
@@ -142,10 +145,14 @@ def test_paper_dag_job_counts_and_paths(workdir):
     # the similar-training-time snapshots (V2 QMDP-Net at 250)
     assert "models/dynmaze_v2/qmdpnet/n10000/s0/snapshots/epoch_0250.pt" in out
     assert "models/grid10_d/transnet/n10000/s0/snapshots/epoch_0050.pt" in out
-    # Table 3: D maps with the Grid D models, S maps with the Grid S models, 25 scenarios
+    # Table 3 on the authors' maps (table3.map_source: authors): D maps with the Grid D models, S maps with the
+    # Grid S models, 25 scenarios
     assert "eval/hospital_d/grid10_d/qmdpnet/n10000/s0/best/summary.csv" in out
-    assert "eval/fr079_s/grid10_s/transnet/n10000/s0/best/summary.csv" in out
-    assert "--domain map_s --envs 1 --per-env 25 --split eval --seed 1000 --map results/paper/maps/intel_lab/grid.npz" in out
+    assert "eval/fr079_authors_s/grid10_s/transnet/n10000/s0/best/summary.csv" in out
+    assert ("--domain map_s --envs 1 --per-env 25 --split eval --seed 1000 "
+            "--map results/paper/maps/intel_lab_authors/grid.npz") in out
+    assert "--spec maps/radish/fr079_authors.json" in out and "maps/radish/fr079.json" not in out
+    assert "table=table3,domain=intel_lab_authors_d,agent=transnet" in out
     assert "--domain grid10_d --envs 100 --per-env 5 --split eval --seed 1000" in out
     assert "results/paper/logs/train/grid10_d/qmdpnet/n10000/s0.log" in out
     assert "results/smoke" not in out
@@ -155,7 +162,8 @@ def test_paper_dag_job_counts_and_paths(workdir):
 @pytest.mark.parametrize("name", ["smoke", "quick"])
 def test_reduced_dags(workdir, name):
     res = snakemake(workdir, "-n", "-p", "--configfile", f"workflow/configs/{name}.yaml")
-    assert job_counts(res.stdout) == PAPER_JOBS  # same experiments, smaller
+    # same experiments, smaller; smoke runs Table 3 on both map sources
+    assert job_counts(res.stdout) == (BOTH_JOBS if name == "smoke" else PAPER_JOBS)
     assert f"results/{name}/tables/comparison.md" in res.stdout
     assert "results/paper/" not in res.stdout  # a --configfile replaces the paper config
 
@@ -175,8 +183,25 @@ def test_several_seeds_multiply_the_runs(workdir):
     counts = job_counts(res.stdout)
     assert counts["train_policy"] == 3 * PAPER_JOBS["train_policy"]
     assert counts["generate_dataset"] == 3 * PAPER_JOBS["generate_dataset"]
-    assert counts["generate_scenarios"] == PAPER_JOBS["generate_scenarios"]  # one evaluation set for all seeds
-    assert counts["evaluate_expert"] == PAPER_JOBS["evaluate_expert"]
+    assert counts["generate_scenarios"] == BOTH_JOBS["generate_scenarios"]  # one evaluation set for all seeds
+    assert counts["evaluate_expert"] == BOTH_JOBS["evaluate_expert"]
+
+
+@pytest.mark.slow
+def test_map_source_selects_table3s_grids(workdir):
+    """table3.map_source: lidar -> our ingestions (+ the Hospital's only map); both -> every row named by its map."""
+    t3 = load_yaml(CONFIGS / "smoke.yaml")["table3"]
+    lidar = snakemake(workdir, "-n", "-p", "--configfile",
+                      variant_config(workdir, "lidar", table3=dict(t3, map_source="lidar"))).stdout
+    assert job_counts(lidar) == PAPER_JOBS
+    for name in ("intel_lab", "fr079", "hospital"):
+        assert f"--spec maps/radish/{name}.json" in lidar
+    assert "_authors" not in lidar
+    both = snakemake(workdir, "-n", "-p", "--configfile", "workflow/configs/smoke.yaml").stdout
+    for name in ("intel_lab", "intel_lab_authors", "fr079", "fr079_authors", "hospital"):
+        assert f"--spec maps/radish/{name}.json" in both
+        assert f"table=table3,domain={name}_s,agent=qmdpnet" in both
+    assert "hospital_authors" not in both
 
 
 @pytest.mark.slow

@@ -17,6 +17,7 @@ table2:               # Grid 10x10 S with 2,000 / 10,000 / 50,000 trajectories; 
 
 table3:               # converged Grid D / Grid S models on the realistic maps, 25 trials each
   maps: [intel_lab, fr079, hospital]
+  map_source: authors   # the authors' cell maps, as the paper (lidar | authors | both; docs/maps.md)
   spec_dir: maps/radish
   scenarios: 25
   models: {d: grid10_d, s: grid10_s}

@@ -19,6 +19,7 @@ table2:
 
 table3:
   maps: [intel_lab, fr079, hospital]
+  map_source: authors
   spec_dir: maps/radish
   scenarios: 25
   models: {d: grid10_d, s: grid10_s}

@@ -17,6 +17,7 @@ table2:
 
 table3:
   maps: [intel_lab, fr079, hospital]
+  map_source: both   # both sources: wires every map spec through the DAG
   spec_dir: maps/radish
   scenarios: 2
   models: {d: grid10_d, s: grid10_s}

@@ -1,6 +1,6 @@
 # Plumbing shared by every rule: config validation, path patterns, wildcard constraints, target lists.
 # Every path of a run lives under results/{run}/ (run = config["run"]), so configs never collide:
-#   maps/{map}/grid.npz                                   ingested realistic maps
+#   maps/{map}/grid.npz                                   ingested realistic maps ({building} or {building}_authors)
 #   data/{domain}/train_n{ntraj}_s{seed}.npz              expert training sets (ntraj = envs x per_env)
 #   scenarios/{scen}.npz                                  evaluation sets: a domain, or {map}_{d|s}
 #   models/{domain}/{model}/n{ntraj}/s{seed}/best.pt      trained networks (+ snapshots/, log.csv)
@@ -32,10 +32,39 @@ def repo_path(*parts):
 MODELS = ["qmdpnet", "transnet"]
 DOMAINS = ["grid10_d", "grid10_s", "maze9_s", "dynmaze_v1", "dynmaze_v2"]
 VARIANTS = ["d", "s"]
-MAPS = config["table3"]["maps"]
 SEEDS = config["seeds"]
 PER_ENV = config["per_env"]
 TABLES = config["tables"]
+
+
+def table3_maps(buildings, source, spec_dir):
+    """Map specs Table 3 runs on (table3.map_source; docs/maps.md). Per building: {b} = our ingestion of its
+    LIDAR rendering, {b}_authors = the authors' cell map. A building without an {b}_authors spec (the
+    Hospital, whose only source is the authors' map, hospital.json) runs once on {b} whatever the source."""
+    out = []
+    for b in buildings:
+        has_authors = os.path.exists(repo_path(spec_dir, f"{b}_authors.json"))
+        if source in ("lidar", "both") or not has_authors:
+            out.append(b)
+        if source in ("authors", "both") and has_authors:
+            out.append(f"{b}_authors")
+    return out
+
+
+MAPS = table3_maps(config["table3"]["maps"], config["table3"]["map_source"], config["table3"]["spec_dir"])
+
+MAP_TITLES = {  # map -> (building, source of the grid), for figure titles
+    "intel_lab": ("Intel Lab", "LIDAR ingestion"),
+    "intel_lab_authors": ("Intel Lab", "authors' map"),
+    "fr079": ("Building 079", "LIDAR ingestion"),
+    "fr079_authors": ("Building 079", "authors' map"),
+    "hospital": ("Hospital", "authors' map"),
+}
+
+
+def map_title(name, variant):
+    building, source = MAP_TITLES.get(name, (name, None))
+    return f"{building} {variant.upper()}" + (f" ({source})" if source else "")
 
 
 def _check_config():

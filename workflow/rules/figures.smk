@@ -19,7 +19,6 @@ DOMAIN_TITLES = {
     "dynmaze_v1": "Dynamic Maze V1 9x9 S",
     "dynmaze_v2": "Dynamic Maze V2 9x9 S",
 }
-MAP_TITLES = {"intel_lab": "Intel Lab", "fr079": "Building 079", "hospital": "Hospital"}
 
 
 # (domain, ntraj) of every network run the configured tables evaluate
@@ -158,7 +157,7 @@ rule plot_map_trajectories:
         exact_expert=flag(config["data"]["exact_expert"], "--exact-expert"),
         device=config["device"],
         title=lambda wc: (
-            f"{MAP_TITLES.get(wc.map, wc.map)} {wc.variant.upper()}: converged "
+            f"{map_title(wc.map, wc.variant)}: converged "
             f"{DOMAIN_TITLES[config['table3']['models'][wc.variant]]} networks and the expert, seed {wc.seed}"
         ),
     log:
@@ -174,5 +173,5 @@ rule plot_map_trajectories:
     shell:
         "python -m transnet figures maps --scenarios {input.scenarios} --grid {input.grid}"
         " --agent qmdpnet={input.qmdpnet} --agent transnet={input.transnet} --expert {params.exact_expert}"
-        " --count 3 {params.k} --device {params.device} --threads {threads} --title '{params.title}'"
+        " --count 3 {params.k} --device {params.device} --threads {threads} --title {params.title:q}"
         " --out {output} > {log} 2>&1"

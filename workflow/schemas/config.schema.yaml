@@ -91,12 +91,22 @@ properties:
     default: {}
     properties:
       maps:
-        description: Map names; each needs maps/radish/{name}.json (ingest-map spec).
+        description: >
+          Buildings (map names). A building's grid from our ingestion of its LIDAR rendering is the spec
+          maps/radish/{name}.json, the authors' cell map {name}_authors.json; a building with only one of
+          them (the Hospital: hospital.json is the authors' map) uses that one for every map_source.
         type: array
         items: {type: string, pattern: "^[a-z0-9_]+$"}
         uniqueItems: true
         minItems: 1
         default: [intel_lab, fr079, hospital]
+      map_source:
+        description: >
+          Which grids Table 3 runs on: "authors" = the TransNet authors' cell maps, the grids the paper's
+          Table 3 used (default, a like-for-like comparison); "lidar" = our ingestion of the LIDAR renderings;
+          "both" = each building on both (Table 3 and the comparison name each row's source). docs/maps.md.
+        enum: [authors, lidar, both]
+        default: authors
       spec_dir:
         description: Folder of the ingest-map specs, relative to the repository root.
         type: string
