@@ -354,6 +354,23 @@ def test_best_snapshots_and_wall_clock(dataset, tmp_path):
     assert cfg_json["train"]["max_epochs"] == 7 and cfg_json["model_config"]["kind"] == "qmdpnet"
 
 
+def test_validation_loss_scores_weights_like_the_log(dataset, tmp_path):
+    """Trainer.validation_loss rescoring a run's checkpoints gives the log's valid_loss of their epochs
+    (the recipe probe scores foreign weights this way), per curriculum stage, and writes nothing."""
+    cfg = small_cfg(dataset, max_epochs=4, snapshot_every=2, patience_first=50, curriculum=(2, 100))
+    trainer_mod.Trainer(cfg, tmp_path / "run", RT).run()
+    rows = read_log(tmp_path / "run")
+    probe = trainer_mod.Trainer(cfg, tmp_path / "probe", RT)
+    for snap in ("epoch_0002.pt", "epoch_0004.pt"):
+        c = torch.load(tmp_path / "run" / "snapshots" / snap, weights_only=True)
+        model = build_model(ModelConfig(**c["model_config"]))
+        model.load_state_dict(c["state_dict"])
+        row = rows[c["epoch"] - 1]
+        assert probe.validation_loss(model, int(row["stage"])) == pytest.approx(float(row["valid_loss"]), rel=1e-6)
+    assert rows[1]["stage"] == "0" and probe.validation_loss(model, 0) != probe.validation_loss(model, 1)
+    assert not (tmp_path / "probe").exists()
+
+
 def test_snapshot_dir_exists_before_the_first_snapshot(dataset, tmp_path):
     trainer_mod.Trainer(small_cfg(dataset, max_epochs=1, snapshot_every=50), tmp_path / "run", RT).run()
     assert (tmp_path / "run" / "snapshots").is_dir() and not any((tmp_path / "run" / "snapshots").iterdir())

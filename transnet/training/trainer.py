@@ -249,9 +249,7 @@ class Trainer:
             _say(f"{self.out}: training already complete ({s['epochs']} epochs, best epoch {s['best_epoch']})")
             return TrainResult(self.out, s["epochs"], s["best_epoch"], s["best_valid_loss"], s["reason"], s["epochs"])
 
-        self.images = torch.from_numpy(self.data.images.astype(np.float32)).to(self.device)
-        self.goals = torch.from_numpy(self.data.traj_goal).to(self.device)
-        self.b0 = torch.from_numpy(self.data.traj_b0).to(self.device)
+        self._load_tensors()
 
         init_seed = derive_seed(cfg.seed, _INIT_KEY)
         torch.manual_seed(init_seed)  # also seeds any draw a model makes from the global generators
@@ -367,6 +365,20 @@ class Trainer:
         _say(f"{self.out}: {epoch} epochs ({reason}); best epoch {result['best_epoch']}, "
              f"valid loss {result['best_valid_loss']:.5f}; {seconds:.1f} s")
         return TrainResult(self.out, epoch, result["best_epoch"], result["best_valid_loss"], reason, resumed_from)
+
+    def _load_tensors(self) -> None:
+        self.images = torch.from_numpy(self.data.images.astype(np.float32)).to(self.device)
+        self.goals = torch.from_numpy(self.data.traj_goal).to(self.device)
+        self.b0 = torch.from_numpy(self.data.traj_b0).to(self.device)
+
+    def validation_loss(self, model: torch.nn.Module, stage: int = -1) -> float:
+        """The validation loss of ``model`` exactly as the log's ``valid_loss`` of that curriculum stage
+        (default: the last), without training or writing anything. Used to score other weights on this
+        run's validation split, e.g. the QMDP-Net authors' (benchmarks/recipe_probe.py)."""
+        if not hasattr(self, "images"):
+            self._load_tensors()
+        feed = self.stages[stage]
+        return self._validate(model.to(self.device), self._to_device(feed.valid), len(feed.valid), feed.valid_entries)
 
     def _stage_objects(self, model, stage: int):
         cfg = self.cfg
