@@ -2,12 +2,15 @@
 
 Rerunning the same command on the same ``--out-dir`` continues after the last completed epoch;
 ``--config DIR/config.json`` reruns a finished run's exact configuration into a new directory.
+``--deadline`` / ``--stop-after-epochs`` stop it cleanly between epochs (exit status 75; rerun to continue).
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 
+from transnet import deadline as dl
 from transnet.errors import TransnetError
 from transnet.training.config import RuntimeConfig, TrainConfig, read_run_record
 
@@ -66,6 +69,11 @@ def register(parser: argparse.ArgumentParser) -> None:
     r.add_argument("--threads", type=int, help="torch.set_num_threads")
     r.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    c = parser.add_argument_group("chunks (stop between epochs, exit status 75, rerun to continue)")
+    c.add_argument("--deadline", metavar="WHEN",
+                   help=f"Unix time or duration from now (90m, 5h): no epoch ends after it (default ${dl.DEADLINE_ENV})")
+    c.add_argument("--stop-after-epochs", type=int, metavar="N",
+                   help=f"stop after N epochs of this call (default ${dl.STOP_AFTER_ENV})")
 
 
 def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, dict | None]:
@@ -90,5 +98,15 @@ def run(args: argparse.Namespace) -> int:
     trainer = Trainer(cfg, args.out_dir, runtime)
     if record is not None and args.data is None and trainer.data_sha256 != record.get("data_sha256"):
         raise TransnetError(f"{cfg.data}: differs from the dataset recorded in {args.config} (sha256)")
-    trainer.run()
+    deadline = dl.parse_deadline(args.deadline, what="--deadline") if args.deadline else dl.env_deadline()
+    stop_after = args.stop_after_epochs if args.stop_after_epochs is not None else dl.env_stop_after_epochs()
+    if stop_after is not None and stop_after < 1:
+        raise TransnetError(f"--stop-after-epochs must be >= 1, got {stop_after}")
+    from transnet.training.trainer import TrainingPaused
+
+    try:
+        trainer.run(deadline=deadline, stop_after_epochs=stop_after)
+    except TrainingPaused as exc:
+        print(f"paused: {exc}", file=sys.stderr)
+        return dl.PAUSED
     return 0

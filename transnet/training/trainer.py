@@ -7,10 +7,12 @@ Output directory:
     snapshots/epoch_NNNN.pt current weights after every ``snapshot_every`` epochs
     resume/state.pt        everything needed to continue after the last completed epoch
     resume/snapshots/      the trainer's own copy of every snapshot (outputs are rebuilt from resume/)
+    sessions.csv           one row per call that trained: commit, CPU, threads, epochs, wall seconds
 
 Epochs are counted as *epochs completed* (the first epoch is 1) in the log and in checkpoints.
 After every epoch the outputs are written first and ``resume/state.pt`` last, each atomically, so
 a run killed at any moment restarts from the last completed epoch and redoes the same computation.
+``run(deadline=..., stop_after_epochs=...)`` stops cleanly between epochs (``TrainingPaused``).
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from transnet.training.config import (RuntimeConfig, TrainConfig, file_sha256, f
 from transnet.training.data import TrajectoryData, load_dataset, split_by_env
 from transnet.training.optim import TF1RMSProp, clip_grad_global_norm_
 from transnet.training.schedule import PlateauSchedule
+from transnet.training.sessions import SessionLog
 from transnet.training.streams import (BlockBatches, TrainStreams, block_counts, effective_lengths,
                                        gather_blocks, validation_plan)
 
@@ -99,6 +102,15 @@ class StageFeed:
     train_blocks: np.ndarray  # (Nt,)
     valid: BlockBatches  # the fixed validation pass
     valid_entries: int  # T x (stream-blocks holding a trajectory): the validation loss's denominator
+
+
+class TrainingPaused(Exception):
+    """``run`` stopped between epochs (deadline or epoch budget); ``resume/state.pt`` holds every completed epoch."""
+
+    def __init__(self, out_dir: Path, epoch: int, max_epochs: int, why: str):
+        super().__init__(f"{out_dir}: stopped after epoch {epoch} of at most {max_epochs} ({why}); "
+                         "rerun the same command to continue")
+        self.epoch = epoch
 
 
 @dataclass
@@ -222,7 +234,12 @@ class Trainer:
 
     # --- the run ----------------------------------------------------------------------------------
 
-    def run(self) -> TrainResult:
+    def run(self, deadline: float | None = None, stop_after_epochs: int | None = None) -> TrainResult:
+        """Train (or resume) to the end. With ``deadline`` (Unix time) the run stops before an epoch that
+        would end after it (estimated from the last epoch); with ``stop_after_epochs`` after that many epochs
+        of this call. A stop raises ``TrainingPaused`` once everything is saved; a finished run always
+        returns."""
+        wall0 = time.time()
         cfg = self.cfg
         if self.runtime.threads:
             torch.set_num_threads(self.runtime.threads)
@@ -266,6 +283,9 @@ class Trainer:
             model.load_state_dict(state["model"])
             _say(f"{self.out}: resuming after epoch {epoch}")
         resumed_from = epoch
+        sessions = SessionLog(self.out / "sessions.csv", torch.get_num_threads(), str(self.device),
+                              torch.__version__, epoch)
+        epoch_wall = seconds / epoch if epoch else 0.0  # estimated wall time of the next epoch
         opt, schedule, streams, belief = self._stage_objects(model, stage)
         if state is not None:
             opt.load_state_dict(state["optimizer"])
@@ -283,6 +303,15 @@ class Trainer:
         B, T = cfg.batch_size, cfg.bptt_steps
         try:
             while epoch < cfg.max_epochs:
+                why = None
+                if stop_after_epochs is not None and epoch - resumed_from >= stop_after_epochs:
+                    why = f"--stop-after-epochs {stop_after_epochs}"
+                elif deadline is not None and time.time() + epoch_wall > deadline:
+                    why = "deadline " + time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(deadline))
+                if why:
+                    sessions.update(epoch, time.time() - wall0, "paused")
+                    raise TrainingPaused(self.out, epoch, cfg.max_epochs, why)
+                w0 = time.time()
                 t0 = time.perf_counter()
                 n = streams.batches_per_epoch
                 batches = self._to_device(gather_blocks(self.data, streams.take(n), cfg.bptt_steps, feed.lim_traj_len))
@@ -358,6 +387,8 @@ class Trainer:
                     "optimizer": _cpu(opt.state_dict()), "schedule": schedule.state_dict(),
                     "streams": streams.state_dict(), "belief": belief.detach().cpu(), "rng": ckpt.rng_state(),
                 })
+                epoch_wall = time.time() - w0
+                sessions.update(epoch, time.time() - wall0, "finished" if finished else "running")
                 if finished:
                     break
         finally:
