@@ -221,7 +221,7 @@ def synthetic_tidy(ref: pd.DataFrame, seeds: int = 1, drop=()) -> pd.DataFrame:
     """The paper's numbers + 1 as reproduced values; `seeds` > 1 gives a +-0.5 interval."""
     df = ref.copy()
     df["value"] = df["value"] + 1
-    df["ci_low"], df["ci_high"], df["n"] = df["value"] - 0.5, df["value"] + 0.5, seeds
+    df["ci_low"], df["ci_high"], df["n"], df["status"] = df["value"] - 0.5, df["value"] + 0.5, seeds, "done"
     keep = ~df.apply(lambda r: (r.table, r.domain, r.agent, r.column) in set(drop), axis=1)
     return df[keep][TIDY_COLUMNS].reset_index(drop=True)
 
@@ -273,7 +273,7 @@ def test_render_empty_results_gives_dashes_and_reduced_sizes_keep_structure(ref)
     for t in TABLES:
         lines = table_lines(render_table(empty, t))
         assert lines and all(c == "--" for cells in lines for c in cells[2:] if c)
-    smoke = pd.DataFrame([("table2", f"grid10_s_n{n}", a, c, 50.0, 49.0, 51.0, 1)
+    smoke = pd.DataFrame([("table2", f"grid10_s_n{n}", a, c, 50.0, 49.0, 51.0, 1, "done")
                           for n in (80, 20, 40) for a in ("qmdpnet", "transnet") for c in ("sr", "tl", "cr")],
                          columns=TIDY_COLUMNS)
     tex = render_table(smoke, "table2")
@@ -330,7 +330,7 @@ def test_read_tidy_validates(tmp_path):
 # Comparison
 
 def _tidy_rows(rows):
-    return pd.DataFrame([(t, d, a, c, v, math.nan, math.nan, 1) for t, d, a, c, v in rows], columns=TIDY_COLUMNS)
+    return pd.DataFrame([(t, d, a, c, v, math.nan, math.nan, 1, "done") for t, d, a, c, v in rows], columns=TIDY_COLUMNS)
 
 
 def test_compare_tolerance_flags(ref):

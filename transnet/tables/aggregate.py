@@ -21,11 +21,14 @@ table1     snapshot    snap_time (summary ``train_seconds``), snap_epochs (summa
 table2/3   converged   sr, tl, cr
 =========  ==========  =======================================================================
 
-Output (one row per cell): ``table, domain, agent, column, value, ci_low, ci_high, n``.
+Output (one row per cell): ``table, domain, agent, column, value, ci_low, ci_high, n, status``.
 ``n`` is the number of seeds (independent training runs) behind the value. With one seed the
 SR/TL/CR interval is the evaluation's own 95 % CI over episodes (from the summary); with two or
 more seeds ``value`` is the mean over seeds and the interval is Student's t 95 % CI of that mean.
 A cell no seed could fill (e.g. TL when nothing succeeded) has an empty value and ``n = 0``.
+``status`` is ``done``, or ``pending`` (value empty, ``n = 0``) when ``allow_pending`` is set and a file
+of one of the cell's entries does not exist yet (its evaluation or training has not finished): a cell is
+never filled from some of its seeds only.
 """
 
 from __future__ import annotations
@@ -43,7 +46,8 @@ from transnet.errors import TransnetError
 from transnet.io import atomic_write_text
 from transnet.tables.layout import AGENTS, LAYOUTS, TABLES, size_row_trajectories
 
-TIDY_COLUMNS = ["table", "domain", "agent", "column", "value", "ci_low", "ci_high", "n"]
+TIDY_COLUMNS = ["table", "domain", "agent", "column", "value", "ci_low", "ci_high", "n", "status"]
+STATUSES = ("done", "pending")
 SUMMARY_COLUMNS = ["label", "agent", "domain", "checkpoint", "epoch", "train_seconds", "n",
                    "sr", "sr_ci_low", "sr_ci_high", "tl", "tl_ci_low", "tl_ci_high",
                    "cr", "cr_ci_low", "cr_ci_high"]
@@ -142,10 +146,28 @@ def total_epochs(log_path: str | Path) -> float:
     return float(pd.to_numeric(df["epoch"], errors="coerce").max())
 
 
+def _prefix(entry: Entry) -> str:
+    return {("table1", "converged"): "conv_", ("table1", "snapshot"): "snap_"}.get((entry.table, entry.group), "")
+
+
+def entry_columns(entry: Entry) -> list[str]:
+    """The columns an entry fills, in the order ``entry_values`` returns them (no file is read)."""
+    columns = [f"{_prefix(entry)}{m}" for m in ("sr", "tl", "cr")]
+    if entry.table == "table1" and entry.agent != "expert":
+        columns = (["snap_time", "snap_epochs"] if entry.group == "snapshot" else ["conv_epochs"]) + columns
+    return columns
+
+
+def entry_files(entry: Entry, epochs: str = "total") -> list[str]:
+    """The files an entry reads: its summary, and the training log for Table 1's epochs run."""
+    needs_log = entry.table == "table1" and entry.agent != "expert" and entry.group == "converged" and epochs == "total"
+    return [entry.summary] + ([entry.log] if needs_log and entry.log else [])
+
+
 def entry_values(entry: Entry, epochs: str = "total") -> list[tuple[str, float, float, float]]:
     """(column, value, ci_low, ci_high) for one entry; intervals NaN where the summary has none."""
     s = read_summary(entry.summary)
-    prefix = {("table1", "converged"): "conv_", ("table1", "snapshot"): "snap_"}.get((entry.table, entry.group), "")
+    prefix = _prefix(entry)
     values = [(f"{prefix}{m}", s[m], s[f"{m}_ci_low"], s[f"{m}_ci_high"]) for m in ("sr", "tl", "cr")]
     if entry.table == "table1" and entry.agent != "expert":
         if entry.group == "snapshot":
@@ -188,14 +210,25 @@ def _sort_key(table: str, domain: str, agent: str, column: str) -> tuple:
     return (TABLES.index(table), row, AGENTS.index(agent), cols.index(column) if column in cols else len(cols))
 
 
-def aggregate(entries: list[Entry], epochs: str = "total") -> pd.DataFrame:
-    """The tidy table of every reproduced number (columns ``TIDY_COLUMNS``)."""
+def aggregate(entries: list[Entry], epochs: str = "total", allow_pending: bool = False) -> pd.DataFrame:
+    """The tidy table of every reproduced number (columns ``TIDY_COLUMNS``).
+
+    With ``allow_pending`` an entry whose files do not all exist makes its cells ``pending`` (instead of
+    a "file not found" error), whatever the cell's other entries hold.
+    """
     if epochs not in EPOCHS_MODES:
         raise TransnetError(f"epochs must be one of {list(EPOCHS_MODES)}, got {epochs!r}")
     if not entries:
         raise TransnetError("aggregate: no entries given")
     cells: dict[tuple[str, str, str, str], list[tuple[int, float, float, float]]] = defaultdict(list)
+    pending: set[tuple[str, str, str, str]] = set()
     for entry in entries:
+        if allow_pending and not all(Path(f).is_file() for f in entry_files(entry, epochs)):
+            for column in entry_columns(entry):
+                key = (entry.table, entry.domain, entry.agent, column)
+                pending.add(key)
+                cells[key]  # noqa: B018 - the cell exists, without values
+            continue
         for column, v, lo, hi in entry_values(entry, epochs):
             key = (entry.table, entry.domain, entry.agent, column)
             if any(seed == entry.seed for seed, *_ in cells[key]):
@@ -204,8 +237,10 @@ def aggregate(entries: list[Entry], epochs: str = "total") -> pd.DataFrame:
             cells[key].append((entry.seed, v, lo, hi))
     rows = []
     for key in sorted(cells, key=lambda k: _sort_key(*k)):
-        value, lo, hi, n = _combine(cells[key])
-        rows.append((*key, value, lo, hi, n))
+        if key in pending:
+            rows.append((*key, math.nan, math.nan, math.nan, 0, "pending"))
+        else:
+            rows.append((*key, *_combine(cells[key]), "done"))
     return pd.DataFrame(rows, columns=TIDY_COLUMNS)
 
 
@@ -215,7 +250,7 @@ def read_tidy(path: str | Path) -> pd.DataFrame:
     if not path.is_file():
         raise TransnetError(f"{path}: file not found")
     try:
-        df = pd.read_csv(path, dtype={"table": str, "domain": str, "agent": str, "column": str})
+        df = pd.read_csv(path, dtype={"table": str, "domain": str, "agent": str, "column": str, "status": str})
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise TransnetError(f"{path}: not a readable CSV ({exc})") from None
     if list(df.columns) != TIDY_COLUMNS:
@@ -228,6 +263,9 @@ def read_tidy(path: str | Path) -> pd.DataFrame:
     for c in ("value", "ci_low", "ci_high", "n"):
         if not pd.api.types.is_numeric_dtype(df[c]):
             raise TransnetError(f"{path}: column {c!r} must hold numbers")
+    bad_status = sorted(set(df["status"].fillna("")) - set(STATUSES))
+    if bad_status:
+        raise TransnetError(f"{path}: column 'status' holds {bad_status}; expected one of {list(STATUSES)}")
     return df
 
 

@@ -6,7 +6,9 @@ does not have), columns ``COMPARISON_COLUMNS``:
 * ``paper``, ``reproduced`` (with ``ci_low``, ``ci_high``, ``n`` from the tidy results), ``diff`` =
   reproduced - paper;
 * ``tolerance``: the rule applied, ``within``: True / False, empty where a side is missing or the
-  column has no tolerance.
+  column has no tolerance;
+* ``status``: the tidy cell's ``done`` / ``pending`` (its job has not finished: the text forms read
+  ``pending``), empty where nothing was reproduced.
 
 Tolerances (``Tolerance``; defaults from the issue): SR and CR within +-5 percentage points, TL within
 +-15 % of the paper's value, the snapshot's epoch exactly (it is a configuration fact). Training
@@ -28,7 +30,7 @@ import pandas as pd
 from transnet.tables.layout import LAYOUTS, metric_of, row_label, size_row_trajectories
 
 COMPARISON_COLUMNS = ["table", "domain", "paper_domain", "agent", "column", "paper", "reproduced",
-                      "ci_low", "ci_high", "n", "diff", "tolerance", "within"]
+                      "ci_low", "ci_high", "n", "diff", "tolerance", "within", "status"]
 
 
 @dataclass(frozen=True)
@@ -86,7 +88,15 @@ def compare(tidy: pd.DataFrame, reference: pd.DataFrame, tolerance: Tolerance = 
     return df
 
 
+def is_pending(row) -> bool:
+    """A tidy or comparison row whose job has not finished."""
+    return getattr(row, "status", "") == "pending"
+
+
 def _row(table, domain, paper_domain, agent, column, paper, rep, tolerance: Tolerance) -> tuple:
+    status = "" if rep is None else ("pending" if is_pending(rep) else "done")
+    if status == "pending":
+        rep = None
     value = float(rep.value) if rep is not None else math.nan
     lo = float(rep.ci_low) if rep is not None else math.nan
     hi = float(rep.ci_high) if rep is not None else math.nan
@@ -94,13 +104,17 @@ def _row(table, domain, paper_domain, agent, column, paper, rep, tolerance: Tole
     diff = value - paper if math.isfinite(value) and math.isfinite(paper) else math.nan
     limit, rule = tolerance.rule(column, paper)
     within = None if (limit is None or not math.isfinite(diff)) else bool(abs(diff) <= limit + 1e-9)
-    return (table, domain, paper_domain, agent, column, paper, value, lo, hi, n, diff, rule, within)
+    return (table, domain, paper_domain, agent, column, paper, value, lo, hi, n, diff, rule, within, status)
 
 
 def summary_counts(cmp: pd.DataFrame) -> tuple[int, int]:
     """(cells within tolerance, cells with a flag)."""
     flagged = cmp["within"].dropna()
     return int(flagged.sum()), int(len(flagged))
+
+
+def pending_count(cmp: pd.DataFrame) -> int:
+    return int((cmp["status"] == "pending").sum()) if "status" in cmp else 0
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -113,7 +127,10 @@ def fmt_value(v: float, column: str) -> str:
 
 
 def fmt_reproduced(row, pm: str = "±") -> str:
-    """Reproduced value with its interval: ``v ± h`` (symmetric, several seeds) or ``v [lo, hi]``."""
+    """Reproduced value with its interval: ``v ± h`` (symmetric, several seeds) or ``v [lo, hi]``;
+    ``pending`` while its job has not finished."""
+    if is_pending(row):
+        return "pending"
     text = fmt_value(row.reproduced, row.column)
     lo, hi = row.ci_low, row.ci_high
     if text == "--" or not (math.isfinite(lo) and math.isfinite(hi)):
@@ -154,10 +171,12 @@ def display_rows(cmp: pd.DataFrame, pm: str = "±") -> list[dict[str, str]]:
 
 def to_markdown(cmp: pd.DataFrame, title: str = "Paper vs reproduction") -> str:
     ok, flagged = summary_counts(cmp)
+    pending = pending_count(cmp)
     header = ["Table", "Domain", "Agent", "Column", "Paper", "Reproduced", "Diff", "Tolerance", "Within"]
     lines = [f"# {title}", "",
              f"{ok} of {flagged} flagged cells within tolerance. Reproduced: value ± 95 % CI half-width over "
-             "seeds (n ≥ 2 seeds) or value [95 % CI over episodes] (one seed); `--` = not available.", "",
+             "seeds (n ≥ 2 seeds) or value [95 % CI over episodes] (one seed); `--` = not available"
+             + (f"; `pending` = its job has not finished ({pending} cells)." if pending else "."), "",
              "| " + " | ".join(header) + " |", "|" + "|".join(["---"] * 4 + ["---:"] * 3 + ["---"] * 2) + "|"]
     for d in display_rows(cmp):
         lines.append("| " + " | ".join(d[k.lower()] for k in header) + " |")

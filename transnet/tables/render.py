@@ -7,7 +7,8 @@ rows, columns, order and number formats (``transnet.tables.layout``):
 * SR / TL / CR with one decimal, epochs and seconds as integers with thousands separators;
 * with several seeds a cell reads ``mean $\\pm$ half-width of the 95 % CI``; with one seed the
   bare value, as in the paper;
-* a cell without a value reads ``--``; cells the paper leaves blank (Expert epochs and time) stay blank.
+* a cell without a value reads ``--``; cells the paper leaves blank (Expert epochs and time) stay blank;
+* a cell whose job has not finished (tidy ``status`` ``pending``) reads ``pending``.
 
 Templates (``workflow/templates``) use ``<< var >>`` / ``<% block %>`` / ``<# comment #>`` so that
 LaTeX braces need no escaping.
@@ -22,7 +23,7 @@ import jinja2
 import pandas as pd
 
 from transnet.errors import TransnetError
-from transnet.tables.compare import display_rows, summary_counts
+from transnet.tables.compare import display_rows, is_pending, pending_count, summary_counts
 from transnet.tables.layout import LAYOUTS, TABLES, is_integer_column, row_label, size_row_trajectories
 
 DEFAULT_TEMPLATES = Path(__file__).resolve().parents[2] / "workflow" / "templates"
@@ -31,6 +32,7 @@ TABLE_TEMPLATES = {"table1": "table1_main.tex.j2", "table2": "table2_set_size.te
 TABLE_FILES = {t: name.removesuffix(".j2") for t, name in TABLE_TEMPLATES.items()}
 COMPARISON_TEMPLATE = "comparison.tex.j2"
 MISSING = "--"
+PENDING = "pending"
 
 _LATEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#",
                   "_": r"\_", "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}"}
@@ -78,7 +80,12 @@ def table_context(tidy: pd.DataFrame, table: str) -> dict:
                     texts.append("")  # blank in the paper too (Expert epochs/time)
                     continue
                 r = cells.get((domain, agent, column))
-                texts.append(MISSING if r is None else format_cell(r.value, r.ci_low, r.ci_high, int(r.n), column))
+                if r is None:
+                    texts.append(MISSING)
+                elif is_pending(r):
+                    texts.append(PENDING)
+                else:
+                    texts.append(format_cell(r.value, r.ci_low, r.ci_high, int(r.n), column))
             agents.append({"label": agent_label, "cells": texts})
         rows.append({"key": domain, "label": latex_escape(row_label(table, domain)), "agents": agents})
     seeds = int(tidy.loc[tidy["table"] == table, "n"].max()) if (tidy["table"] == table).any() else 0
@@ -117,7 +124,8 @@ def render_table(tidy: pd.DataFrame, table: str, templates: str | Path = DEFAULT
 
 def render_comparison_tex(cmp: pd.DataFrame, templates: str | Path = DEFAULT_TEMPLATES, run: str = "") -> str:
     ok, flagged = summary_counts(cmp)
+    pending = pending_count(cmp)
     # "±" is not special to LaTeX: escape everything, then make it math
     rows = [{k: latex_escape(v).replace("±", r"$\pm$") for k, v in d.items()} for d in display_rows(cmp)]
     return _render(_environment(templates), COMPARISON_TEMPLATE, run=latex_escape(run), rows=rows,
-                   within=ok, flagged=flagged)
+                   within=ok, flagged=flagged, pending=pending)
