@@ -10,7 +10,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import time
 
+from transnet.deadline import DEADLINE_ENV, PAUSED, env_deadline
 from transnet.errors import TransnetError
 
 # command -> (module, one-line help)
@@ -22,7 +24,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "aggregate": ("transnet.tables.cli_aggregate", "collect evaluation summaries into tidy CSVs"),
     "render-tables": ("transnet.tables.cli_render", "render the paper's tables and the comparison"),
     "figures": ("transnet.figures.cli", "draw kernels, learning curves, maze and map figures"),
+    "store": ("transnet.store", "save or restore a run's committed state (chunked runs)"),
 }
+# Commands that run after a chunk's deadline; every other one refuses to start (transnet.deadline).
+AFTER_DEADLINE = ("train", "store")
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -43,6 +48,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser(command if command in COMMANDS else None)
     args = parser.parse_args(argv)
     try:
+        deadline = env_deadline()
+        if deadline is not None and args.command not in AFTER_DEADLINE and time.time() >= deadline:
+            print(f"paused: the chunk's deadline ({DEADLINE_ENV}) has passed; {args.command} not started",
+                  file=sys.stderr)
+            return PAUSED
         status = args._run(args)
     except TransnetError as exc:
         print(f"error: {exc}", file=sys.stderr)
