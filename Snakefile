@@ -24,3 +24,9 @@ rule all:
     input:
         all_targets(),
     default_target: True
+
+
+# Every dataset and scenario set (not committed; regenerated before `store restore`: docs/workflow.md).
+rule inputs:
+    input:
+        input_targets(),

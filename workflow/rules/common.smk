@@ -13,6 +13,7 @@ import os
 from pathlib import Path
 
 from snakemake.exceptions import WorkflowError
+from snakemake.logging import logger
 from snakemake.utils import validate
 
 validate(config, schema="../schemas/config.schema.yaml")
@@ -64,6 +65,32 @@ _check_config()
 os.environ.update(PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
 
 
+def _export_chunk_controls():
+    """--config deadline= / stop_after_epochs= reach the jobs as environment variables (transnet/deadline.py),
+    not as parameters, so that a chunk's deadline never makes Snakemake rerun a finished job."""
+    if config.get("deadline") is None and config.get("stop_after_epochs") is None:
+        return
+    import sys
+    import time
+
+    sys.path.insert(0, str(REPO))  # this checkout's package, installed or not
+    from transnet.deadline import DEADLINE_ENV, STOP_AFTER_ENV, parse_deadline
+    from transnet.errors import TransnetError
+
+    if config.get("deadline") is not None:
+        try:
+            when = parse_deadline(config["deadline"], what="config deadline")
+        except TransnetError as exc:
+            raise WorkflowError(str(exc)) from None
+        os.environ[DEADLINE_ENV] = repr(when)
+        logger.info(f"chunk deadline {time.strftime('%Y-%m-%d %H:%M:%S', time.localtime(when))} ({DEADLINE_ENV}={when!r})")
+    if config.get("stop_after_epochs") is not None:
+        os.environ[STOP_AFTER_ENV] = str(config["stop_after_epochs"])
+
+
+_export_chunk_controls()
+
+
 wildcard_constraints:
     domain="|".join(DOMAINS),
     model="|".join(MODELS),
@@ -80,6 +107,19 @@ wildcard_constraints:
 
 def ntraj_of(envs):
     return envs * PER_ENV
+
+
+def train_runs():
+    """(domain, ntraj) of every network run the configured tables evaluate (each for both models and all seeds)."""
+    n_main = ntraj_of(config["table1"]["envs"])
+    runs = set()
+    if "table1" in TABLES:
+        runs |= {(model_domain(d), n_main) for d in config["table1"]["domains"]}
+    if "table2" in TABLES:
+        runs |= {(config["table2"]["domain"], ntraj_of(e)) for e in config["table2"]["envs"]}
+    if "table3" in TABLES:
+        runs |= {(config["table3"]["models"][v], n_main) for v in VARIANTS}
+    return sorted(runs)
 
 
 def train_data_domain(domain):
@@ -209,6 +249,27 @@ TABLE_OUTPUTS = {
     "comparison_md": f"{RESULTS}/tables/comparison.md",
     "comparison_tex": f"{RESULTS}/tables/comparison.tex",
 }
+
+
+def scenario_sets():
+    """Every evaluation set the configured tables use."""
+    scens = []
+    if "table1" in TABLES:
+        scens += config["table1"]["domains"]
+    if "table2" in TABLES:
+        scens.append(config["table2"]["domain"])
+    if "table3" in TABLES:
+        scens += [f"{m}_{v}" for m in MAPS for v in VARIANTS]
+    return sorted(set(scens))
+
+
+def input_targets():
+    """What `snakemake inputs` builds: every dataset and scenario set (and, through them, map) of this config.
+    They are not committed (docs/workflow.md, "Chunked runs"): a fresh clone regenerates them, same bytes."""
+    datasets = {
+        f"{RESULTS}/data/{train_data_domain(d)}/train_n{n}_s{s}.npz" for d, n in train_runs() for s in SEEDS
+    }
+    return sorted(datasets) + [f"{RESULTS}/scenarios/{scen}.npz" for scen in scenario_sets()]
 
 
 def all_targets():

@@ -24,13 +24,7 @@ MAP_TITLES = {"intel_lab": "Intel Lab", "fr079": "Building 079", "hospital": "Ho
 
 # (domain, ntraj) of every network run the configured tables evaluate
 _N_MAIN = ntraj_of(config["table1"]["envs"])
-_FIGURE_RUNS = set()
-if "table1" in TABLES:
-    _FIGURE_RUNS |= {(model_domain(d), _N_MAIN) for d in config["table1"]["domains"]}
-if "table2" in TABLES:
-    _FIGURE_RUNS |= {(config["table2"]["domain"], ntraj_of(e)) for e in config["table2"]["envs"]}
-if "table3" in TABLES:
-    _FIGURE_RUNS |= {(config["table3"]["models"][v], _N_MAIN) for v in VARIANTS}
+_FIGURE_RUNS = train_runs()
 
 FIGURE_TARGETS = [
     f"{FIGURES}/kernels/{domain}/n{ntraj}/s{seed}/{which}{ext}"

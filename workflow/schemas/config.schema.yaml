@@ -237,3 +237,16 @@ properties:
       generate_scenarios: {type: integer, minimum: 1, default: 2000}
       train_policy: {type: integer, minimum: 1, default: 8000}
       evaluate: {type: integer, minimum: 1, default: 4000}
+
+  # Chunk controls (docs/workflow.md, "Chunked runs"): given on the command line with --config, never in a
+  # config file; no default, and not job parameters (they reach the jobs as environment variables).
+  deadline:
+    description: >
+      End of a time-boxed chunk: a Unix time (date -d '+5 hours' +%s) or a duration from when the workflow
+      loads (90m, 5h, 3600s). Training stops before an epoch that would end after it (resume state saved, job
+      not done); commands started after it exit at once. Exported to jobs as TRANSNET_DEADLINE.
+    type: [number, string]
+  stop_after_epochs:
+    description: Every training job stops after this many epochs of its call (a deterministic interruption for tests). Exported as TRANSNET_STOP_AFTER_EPOCHS.
+    type: integer
+    minimum: 1
