@@ -1,23 +1,18 @@
 """End to end: the smoke config runs every stage and renders every table (a few minutes on 2 cores).
 
 Runs ``snakemake -j2 --configfile workflow/configs/smoke.yaml`` with a temporary working directory
-(``--directory``), so nothing is written into the checkout. Set ``TRANSNET_SKIP_SMOKE=1`` to skip it.
+(``--directory``; fixture ``smoke_run`` in conftest.py), so nothing is written into the checkout. Set
+``TRANSNET_SKIP_SMOKE=1`` to skip it.
 """
 
 from __future__ import annotations
 
 import os
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pandas as pd
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared"
-RADISH = SHARED / "radish"
 
 pytestmark = [
     pytest.mark.slow,
@@ -34,16 +29,8 @@ NUMBER = re.compile(r"^-?[\d,]+(\.\d)?( \$\\pm\$ [\d,]+(\.\d)?)?$")
 
 
 @pytest.fixture(scope="module")
-def smoke_tables(tmp_path_factory) -> Path:
-    if not RADISH.is_dir():
-        pytest.skip(f"{RADISH} not found: the realistic maps need the shared Radish images")
-    work = tmp_path_factory.mktemp("smoke")
-    cmd = [sys.executable, "-m", "snakemake", "-j2", "--snakefile", str(ROOT / "Snakefile"), "--directory", str(work),
-           "--configfile", str(ROOT / "workflow" / "configs" / "smoke.yaml"), "--config", f"radish_dir={RADISH}",
-           "--show-failed-logs"]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=1500)
-    assert res.returncode == 0, res.stdout[-4000:] + res.stderr[-4000:]
-    return work / "results" / "smoke" / "tables"
+def smoke_tables(smoke_run) -> Path:
+    return smoke_run / "results" / "smoke" / "tables"
 
 
 def body_lines(tex: str) -> list[list[str]]:
