@@ -186,6 +186,9 @@ def main() -> None:
     ap.add_argument("--envs", type=int, default=2000)
     ap.add_argument("--per-env", type=int, default=5)
     ap.add_argument("--data-dir", type=Path, default=Path(tempfile.gettempdir()) / "bench_epoch_data")
+    ap.add_argument("--baseline-dir", type=Path,
+                    help="keep the baseline worktree here and reuse it (with its compiled kernels) in later runs; "
+                         "default: a temporary one, removed at the end")
     ap.add_argument("--no-kernels", action="store_true", help="skip the GEMM and kernel probes")
     ap.add_argument("--probe", action="store_true", help=argparse.SUPPRESS)  # internal: run the probes here
     args = ap.parse_args()
@@ -207,9 +210,16 @@ def main() -> None:
     datasets = {d: ensure_dataset(args.data_dir, d, args.envs, args.per_env) for d in args.domains}
 
     scratch = Path(tempfile.mkdtemp(prefix="bench_epoch_"))
-    base_tree = scratch / "baseline"
-    subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(base_tree), rev], check=True,
-                   capture_output=True)
+    base_tree = args.baseline_dir.resolve() if args.baseline_dir else scratch / "baseline"
+    reuse = args.baseline_dir is not None and (base_tree / ".git").exists()
+    if reuse:
+        here = subprocess.run(["git", "-C", str(base_tree), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True).stdout.strip()
+        if here != rev:
+            sys.exit(f"bench_epoch: {base_tree} holds {here}, not the baseline {rev}")
+    else:
+        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(base_tree), rev], check=True,
+                       capture_output=True)
     trees = {"baseline": base_tree, "new": REPO}
     try:
         probes = {}
@@ -233,8 +243,9 @@ def main() -> None:
         if not args.no_kernels:
             gemm1 = gemm_probe(args.threads)
     finally:
-        subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(base_tree)], check=False,
-                       capture_output=True)
+        if args.baseline_dir is None:
+            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(base_tree)], check=False,
+                           capture_output=True)
         subprocess.run(["rm", "-rf", str(scratch)], check=False)
 
     print()
