@@ -14,9 +14,12 @@ their autograd nodes, not by arithmetic: fused, a training step takes about half
 Layout is cell-major: (..., P, B) with the batch lane b innermost, so LLVM vectorises every lane loop;
 those loops have no branches (a fused loop with the max inside does not vectorise and is ~10x slower).
 Out-of-grid taps read a zero row P; ``nb`` (9, P) int64 is ``transition.neighbour_index`` (P = outside).
-In value iteration TransNet's per-cell kernels are materialised (``cell_kernels``, (A, 9, P, B), or
-(A, 9, P, 1) when the whole batch has one map) and streamed, since each is used K times: gathering a
-lane's kernel from the small table inside the loop is ~3x slower. The filter uses each weight once, so it
+In value iteration TransNet's per-cell kernels are materialised (``cell_kernels``, (P, A, 9, B), or
+(P, A, 9, 1) when the whole batch has one map) and streamed in cell order, since each is used K times:
+gathering a lane's kernel from the small table inside the loop is ~3x slower. With A = 5 (both networks)
+one pass over a cell's lanes computes all five actions from the same nine loaded neighbour values and
+keeps the max and first argmax in registers (``_cell5_*``, one small function per loop so that each
+lane loop sees plain contiguous rows and vectorises); other A take a pass per action, then the max. The filter uses each weight once, so it
 gathers them from the table instead (materialising them only adds memory traffic, ~90 MB a step on the
 Hospital map).
 
@@ -34,32 +37,219 @@ from numba import njit
 
 @njit(cache=True, nogil=True)
 def cell_kernels(table, classes):  # pragma: no cover - compiled
-    """table (C, A, 9), classes (P, L) -> (A, 9, P, L): the kernel each cell uses for each action (L = B, or 1
-    when every lane has the same map)."""
+    """table (C, A, 9), classes (P, L) -> (P, A, 9, L): the kernel each cell uses for each action (L = B, or 1
+    when every lane has the same map). Cell first, so that a pass over the cells streams it in order."""
     num_actions = table.shape[1]
     cells, batch = classes.shape
-    kern = np.empty((num_actions, 9, cells, batch), table.dtype)
-    for a in range(num_actions):
-        for n in range(9):
-            tab = table[:, a, n]
-            for p in range(cells):
-                cls = classes[p]
-                out = kern[a, n, p]
+    kern = np.empty((cells, num_actions, 9, batch), table.dtype)
+    for p in range(cells):
+        cls = classes[p]
+        for a in range(num_actions):
+            for n in range(9):
+                tab, out = table[:, a, n], kern[p, a, n]
                 for b in range(batch):
                     out[b] = tab[cls[b]]
     return kern
 
 
 @njit(cache=True, nogil=True)
+def _vi_forward5(reward, kern, nb, k, values, best, q_out):  # pragma: no cover - compiled
+    """``vi_forward`` for A = 5 (both networks): per cell one pass over the lanes computes the 5 actions' Q
+    from the same 9 neighbour values and keeps their max and first argmax (``_cell5_*``), instead of a pass
+    per action and a pass for the max. Same sums in the same order as ``_vi_forward_any``, so the same bits.
+    ``best`` needs at least one row (a scratch row when not kept)."""
+    cells = reward.shape[1]
+    nvals, nbest = values.shape[0], best.shape[0]
+    per_lane, per_cell = kern.shape[3] > 1, kern.shape[0] > 1
+    nbt = np.ascontiguousarray(nb.T)  # (P, 9)
+    for p in range(cells):  # V_0 = 0: Q_1 = R
+        if k == 1:
+            q_out[:, p] = reward[:, p]
+        else:
+            _cell5_first(reward, p, values[1 % nvals, p], best[0, p])
+    for it in range(2, k + 1):
+        src = values[(it - 1) % nvals]
+        last = it == k
+        for p in range(cells):
+            if per_lane:
+                if last:
+                    _cell5_lane_q(src, nbt[p], reward, p, kern[p], q_out)
+                else:
+                    _cell5_lane_max(src, nbt[p], reward, p, kern[p], values[it % nvals, p], best[(it - 1) % nbest, p])
+            else:
+                kc = kern[p if per_cell else 0, :, :, 0]
+                if last:
+                    _cell5_shared_q(src, nbt[p], reward, p, kc, q_out)
+                else:
+                    _cell5_shared_max(src, nbt[p], reward, p, kc, values[it % nvals, p], best[(it - 1) % nbest, p])
+
+
+@njit(cache=True, nogil=True)
+def _cell5_first(reward, p, dst, arg):  # pragma: no cover - compiled
+    """V_1 = max_a R and its first argmax for one cell."""
+    r0, r1, r2, r3, r4 = reward[0, p], reward[1, p], reward[2, p], reward[3, p], reward[4, p]
+    for b in range(reward.shape[2]):
+        q0, q1, q2, q3, q4 = r0[b], r1[b], r2[b], r3[b], r4[b]
+        m, i = q0, np.int8(0)
+        t = (q1 > m) | (q1 != q1)
+        m = q1 if t else m
+        i = np.int8(1) if t else i
+        t = (q2 > m) | (q2 != q2)
+        m = q2 if t else m
+        i = np.int8(2) if t else i
+        t = (q3 > m) | (q3 != q3)
+        m = q3 if t else m
+        i = np.int8(3) if t else i
+        t = (q4 > m) | (q4 != q4)
+        m = q4 if t else m
+        i = np.int8(4) if t else i
+        dst[b] = m
+        arg[b] = i
+
+
+@njit(cache=True, nogil=True)
+def _cell5_shared_max(src, nbp, reward, p, kc, dst, arg):  # pragma: no cover - compiled
+    """V and the first maximal action of one cell, kernels shared by the lanes (kc (A, 9))."""
+    s0, s1, s2, s3, s4, s5, s6, s7, s8 = (src[nbp[0]], src[nbp[1]], src[nbp[2]], src[nbp[3]], src[nbp[4]], src[nbp[5]],
+                                          src[nbp[6]], src[nbp[7]], src[nbp[8]])
+    r0, r1, r2, r3, r4 = reward[0, p], reward[1, p], reward[2, p], reward[3, p], reward[4, p]
+    k00, k01, k02, k03, k04, k05, k06, k07, k08 = (kc[0, 0], kc[0, 1], kc[0, 2], kc[0, 3], kc[0, 4], kc[0, 5], kc[0, 6],
+                                                    kc[0, 7], kc[0, 8])
+    k10, k11, k12, k13, k14, k15, k16, k17, k18 = (kc[1, 0], kc[1, 1], kc[1, 2], kc[1, 3], kc[1, 4], kc[1, 5], kc[1, 6],
+                                                    kc[1, 7], kc[1, 8])
+    k20, k21, k22, k23, k24, k25, k26, k27, k28 = (kc[2, 0], kc[2, 1], kc[2, 2], kc[2, 3], kc[2, 4], kc[2, 5], kc[2, 6],
+                                                    kc[2, 7], kc[2, 8])
+    k30, k31, k32, k33, k34, k35, k36, k37, k38 = (kc[3, 0], kc[3, 1], kc[3, 2], kc[3, 3], kc[3, 4], kc[3, 5], kc[3, 6],
+                                                    kc[3, 7], kc[3, 8])
+    k40, k41, k42, k43, k44, k45, k46, k47, k48 = (kc[4, 0], kc[4, 1], kc[4, 2], kc[4, 3], kc[4, 4], kc[4, 5], kc[4, 6],
+                                                    kc[4, 7], kc[4, 8])
+    for b in range(src.shape[1]):
+        x0, x1, x2, x3, x4, x5, x6, x7, x8 = s0[b], s1[b], s2[b], s3[b], s4[b], s5[b], s6[b], s7[b], s8[b]
+        q0 = r0[b] + k00 * x0 + k01 * x1 + k02 * x2 + k03 * x3 + k04 * x4 + k05 * x5 + k06 * x6 + k07 * x7 + k08 * x8
+        q1 = r1[b] + k10 * x0 + k11 * x1 + k12 * x2 + k13 * x3 + k14 * x4 + k15 * x5 + k16 * x6 + k17 * x7 + k18 * x8
+        q2 = r2[b] + k20 * x0 + k21 * x1 + k22 * x2 + k23 * x3 + k24 * x4 + k25 * x5 + k26 * x6 + k27 * x7 + k28 * x8
+        q3 = r3[b] + k30 * x0 + k31 * x1 + k32 * x2 + k33 * x3 + k34 * x4 + k35 * x5 + k36 * x6 + k37 * x7 + k38 * x8
+        q4 = r4[b] + k40 * x0 + k41 * x1 + k42 * x2 + k43 * x3 + k44 * x4 + k45 * x5 + k46 * x6 + k47 * x7 + k48 * x8
+        m, i = q0, np.int8(0)
+        t = (q1 > m) | (q1 != q1)  # strictly greater keeps the first maximum; NaN wins
+        m = q1 if t else m
+        i = np.int8(1) if t else i
+        t = (q2 > m) | (q2 != q2)  # strictly greater keeps the first maximum; NaN wins
+        m = q2 if t else m
+        i = np.int8(2) if t else i
+        t = (q3 > m) | (q3 != q3)  # strictly greater keeps the first maximum; NaN wins
+        m = q3 if t else m
+        i = np.int8(3) if t else i
+        t = (q4 > m) | (q4 != q4)  # strictly greater keeps the first maximum; NaN wins
+        m = q4 if t else m
+        i = np.int8(4) if t else i
+        dst[b] = m
+        arg[b] = i
+
+
+@njit(cache=True, nogil=True)
+def _cell5_shared_q(src, nbp, reward, p, kc, q_out):  # pragma: no cover - compiled
+    """Q_K of one cell, kernels shared by the lanes (kc (A, 9))."""
+    s0, s1, s2, s3, s4, s5, s6, s7, s8 = (src[nbp[0]], src[nbp[1]], src[nbp[2]], src[nbp[3]], src[nbp[4]], src[nbp[5]],
+                                          src[nbp[6]], src[nbp[7]], src[nbp[8]])
+    r0, r1, r2, r3, r4 = reward[0, p], reward[1, p], reward[2, p], reward[3, p], reward[4, p]
+    k00, k01, k02, k03, k04, k05, k06, k07, k08 = (kc[0, 0], kc[0, 1], kc[0, 2], kc[0, 3], kc[0, 4], kc[0, 5], kc[0, 6],
+                                                    kc[0, 7], kc[0, 8])
+    k10, k11, k12, k13, k14, k15, k16, k17, k18 = (kc[1, 0], kc[1, 1], kc[1, 2], kc[1, 3], kc[1, 4], kc[1, 5], kc[1, 6],
+                                                    kc[1, 7], kc[1, 8])
+    k20, k21, k22, k23, k24, k25, k26, k27, k28 = (kc[2, 0], kc[2, 1], kc[2, 2], kc[2, 3], kc[2, 4], kc[2, 5], kc[2, 6],
+                                                    kc[2, 7], kc[2, 8])
+    k30, k31, k32, k33, k34, k35, k36, k37, k38 = (kc[3, 0], kc[3, 1], kc[3, 2], kc[3, 3], kc[3, 4], kc[3, 5], kc[3, 6],
+                                                    kc[3, 7], kc[3, 8])
+    k40, k41, k42, k43, k44, k45, k46, k47, k48 = (kc[4, 0], kc[4, 1], kc[4, 2], kc[4, 3], kc[4, 4], kc[4, 5], kc[4, 6],
+                                                    kc[4, 7], kc[4, 8])
+    o0, o1, o2, o3, o4 = q_out[0, p], q_out[1, p], q_out[2, p], q_out[3, p], q_out[4, p]
+    for b in range(src.shape[1]):
+        x0, x1, x2, x3, x4, x5, x6, x7, x8 = s0[b], s1[b], s2[b], s3[b], s4[b], s5[b], s6[b], s7[b], s8[b]
+        q0 = r0[b] + k00 * x0 + k01 * x1 + k02 * x2 + k03 * x3 + k04 * x4 + k05 * x5 + k06 * x6 + k07 * x7 + k08 * x8
+        q1 = r1[b] + k10 * x0 + k11 * x1 + k12 * x2 + k13 * x3 + k14 * x4 + k15 * x5 + k16 * x6 + k17 * x7 + k18 * x8
+        q2 = r2[b] + k20 * x0 + k21 * x1 + k22 * x2 + k23 * x3 + k24 * x4 + k25 * x5 + k26 * x6 + k27 * x7 + k28 * x8
+        q3 = r3[b] + k30 * x0 + k31 * x1 + k32 * x2 + k33 * x3 + k34 * x4 + k35 * x5 + k36 * x6 + k37 * x7 + k38 * x8
+        q4 = r4[b] + k40 * x0 + k41 * x1 + k42 * x2 + k43 * x3 + k44 * x4 + k45 * x5 + k46 * x6 + k47 * x7 + k48 * x8
+        o0[b] = q0
+        o1[b] = q1
+        o2[b] = q2
+        o3[b] = q3
+        o4[b] = q4
+
+
+@njit(cache=True, nogil=True)
+def _cell5_lane_max(src, nbp, reward, p, kp, dst, arg):  # pragma: no cover - compiled
+    """V and the first maximal action of one cell, per-lane kernels (kp (A, 9, B))."""
+    s0, s1, s2, s3, s4, s5, s6, s7, s8 = (src[nbp[0]], src[nbp[1]], src[nbp[2]], src[nbp[3]], src[nbp[4]], src[nbp[5]],
+                                          src[nbp[6]], src[nbp[7]], src[nbp[8]])
+    r0, r1, r2, r3, r4 = reward[0, p], reward[1, p], reward[2, p], reward[3, p], reward[4, p]
+    for b in range(src.shape[1]):
+        x0, x1, x2, x3, x4, x5, x6, x7, x8 = s0[b], s1[b], s2[b], s3[b], s4[b], s5[b], s6[b], s7[b], s8[b]
+        q0 = r0[b] + kp[0, 0, b] * x0 + kp[0, 1, b] * x1 + kp[0, 2, b] * x2 + kp[0, 3, b] * x3 + kp[0, 4, b] * x4 + kp[0, 5, b] * x5 + kp[0, 6, b] * x6 + kp[0, 7, b] * x7 + kp[0, 8, b] * x8
+        q1 = r1[b] + kp[1, 0, b] * x0 + kp[1, 1, b] * x1 + kp[1, 2, b] * x2 + kp[1, 3, b] * x3 + kp[1, 4, b] * x4 + kp[1, 5, b] * x5 + kp[1, 6, b] * x6 + kp[1, 7, b] * x7 + kp[1, 8, b] * x8
+        q2 = r2[b] + kp[2, 0, b] * x0 + kp[2, 1, b] * x1 + kp[2, 2, b] * x2 + kp[2, 3, b] * x3 + kp[2, 4, b] * x4 + kp[2, 5, b] * x5 + kp[2, 6, b] * x6 + kp[2, 7, b] * x7 + kp[2, 8, b] * x8
+        q3 = r3[b] + kp[3, 0, b] * x0 + kp[3, 1, b] * x1 + kp[3, 2, b] * x2 + kp[3, 3, b] * x3 + kp[3, 4, b] * x4 + kp[3, 5, b] * x5 + kp[3, 6, b] * x6 + kp[3, 7, b] * x7 + kp[3, 8, b] * x8
+        q4 = r4[b] + kp[4, 0, b] * x0 + kp[4, 1, b] * x1 + kp[4, 2, b] * x2 + kp[4, 3, b] * x3 + kp[4, 4, b] * x4 + kp[4, 5, b] * x5 + kp[4, 6, b] * x6 + kp[4, 7, b] * x7 + kp[4, 8, b] * x8
+        m, i = q0, np.int8(0)
+        t = (q1 > m) | (q1 != q1)  # strictly greater keeps the first maximum; NaN wins
+        m = q1 if t else m
+        i = np.int8(1) if t else i
+        t = (q2 > m) | (q2 != q2)  # strictly greater keeps the first maximum; NaN wins
+        m = q2 if t else m
+        i = np.int8(2) if t else i
+        t = (q3 > m) | (q3 != q3)  # strictly greater keeps the first maximum; NaN wins
+        m = q3 if t else m
+        i = np.int8(3) if t else i
+        t = (q4 > m) | (q4 != q4)  # strictly greater keeps the first maximum; NaN wins
+        m = q4 if t else m
+        i = np.int8(4) if t else i
+        dst[b] = m
+        arg[b] = i
+
+
+@njit(cache=True, nogil=True)
+def _cell5_lane_q(src, nbp, reward, p, kp, q_out):  # pragma: no cover - compiled
+    """Q_K of one cell, per-lane kernels (kp (A, 9, B))."""
+    s0, s1, s2, s3, s4, s5, s6, s7, s8 = (src[nbp[0]], src[nbp[1]], src[nbp[2]], src[nbp[3]], src[nbp[4]], src[nbp[5]],
+                                          src[nbp[6]], src[nbp[7]], src[nbp[8]])
+    r0, r1, r2, r3, r4 = reward[0, p], reward[1, p], reward[2, p], reward[3, p], reward[4, p]
+    o0, o1, o2, o3, o4 = q_out[0, p], q_out[1, p], q_out[2, p], q_out[3, p], q_out[4, p]
+    for b in range(src.shape[1]):
+        x0, x1, x2, x3, x4, x5, x6, x7, x8 = s0[b], s1[b], s2[b], s3[b], s4[b], s5[b], s6[b], s7[b], s8[b]
+        q0 = r0[b] + kp[0, 0, b] * x0 + kp[0, 1, b] * x1 + kp[0, 2, b] * x2 + kp[0, 3, b] * x3 + kp[0, 4, b] * x4 + kp[0, 5, b] * x5 + kp[0, 6, b] * x6 + kp[0, 7, b] * x7 + kp[0, 8, b] * x8
+        q1 = r1[b] + kp[1, 0, b] * x0 + kp[1, 1, b] * x1 + kp[1, 2, b] * x2 + kp[1, 3, b] * x3 + kp[1, 4, b] * x4 + kp[1, 5, b] * x5 + kp[1, 6, b] * x6 + kp[1, 7, b] * x7 + kp[1, 8, b] * x8
+        q2 = r2[b] + kp[2, 0, b] * x0 + kp[2, 1, b] * x1 + kp[2, 2, b] * x2 + kp[2, 3, b] * x3 + kp[2, 4, b] * x4 + kp[2, 5, b] * x5 + kp[2, 6, b] * x6 + kp[2, 7, b] * x7 + kp[2, 8, b] * x8
+        q3 = r3[b] + kp[3, 0, b] * x0 + kp[3, 1, b] * x1 + kp[3, 2, b] * x2 + kp[3, 3, b] * x3 + kp[3, 4, b] * x4 + kp[3, 5, b] * x5 + kp[3, 6, b] * x6 + kp[3, 7, b] * x7 + kp[3, 8, b] * x8
+        q4 = r4[b] + kp[4, 0, b] * x0 + kp[4, 1, b] * x1 + kp[4, 2, b] * x2 + kp[4, 3, b] * x3 + kp[4, 4, b] * x4 + kp[4, 5, b] * x5 + kp[4, 6, b] * x6 + kp[4, 7, b] * x7 + kp[4, 8, b] * x8
+        o0[b] = q0
+        o1[b] = q1
+        o2[b] = q2
+        o3[b] = q3
+        o4[b] = q4
+
+
+
+@njit(cache=True, nogil=True)
 def vi_forward(reward, kern, nb, k, values, best, q_out):  # pragma: no cover - compiled
     """Q_K into ``q_out`` (A, P, B), and V_it into values[it % len(values)] for it = 1..K-1 (pass K rows to
-    keep them all, 2 to ping-pong), the first maximal action into best[it - 1] (pass 0 rows to skip).
-    ``kern`` (A, 9, P or 1, B or 1): the kernels, per cell and lane, broadcast where a dimension is 1 (QMDP-Net:
-    (A, 9, 1, 1); TransNet on one map for the whole batch: (A, 9, P, 1), which needs no per-lane loads).
+    keep them all, 2 to ping-pong), the first maximal action into best[(it - 1) % len(best)] (pass K-1 rows to
+    keep them all, one scratch row otherwise). ``kern`` (P or 1, A, 9, B or 1): the kernels, per cell and
+    lane, broadcast where a dimension is 1 (QMDP-Net: (1, A, 9, 1); TransNet on one map for the whole batch:
+    (P, A, 9, 1), which needs no per-lane loads).
     """
+    if reward.shape[0] == 5:  # both networks: the fused pass
+        _vi_forward5(reward, kern, nb, k, values, best, q_out)
+    else:
+        _vi_forward_any(reward, kern, nb, k, values, best, q_out)
+
+
+@njit(cache=True, nogil=True)
+def _vi_forward_any(reward, kern, nb, k, values, best, q_out):  # pragma: no cover - compiled
+    """``vi_forward`` for any number of actions: per cell and action one pass over the lanes, then the max."""
     num_actions, cells, batch = reward.shape
-    keep = best.shape[0] > 0
-    per_lane, per_cell = kern.shape[3] > 1, kern.shape[2] > 1
+    nbest = best.shape[0]
+    per_lane, per_cell = kern.shape[3] > 1, kern.shape[0] > 1
     nvals = values.shape[0]
     qa = np.empty(batch, reward.dtype)  # Q_it(a, p, .) of the action in hand
     vm = np.empty(batch, reward.dtype)  # running max over the actions so far
@@ -78,17 +268,15 @@ def vi_forward(reward, kern, nb, k, values, best, q_out):  # pragma: no cover - 
                     for b in range(batch):
                         qa[b] = rew[b]
                 elif per_lane:
-                    ka = kern[a]
-                    t0, t1, t2, t3, t4, t5, t6, t7, t8 = (ka[0, p], ka[1, p], ka[2, p], ka[3, p], ka[4, p], ka[5, p],
-                                                          ka[6, p], ka[7, p], ka[8, p])
+                    ka = kern[p, a]
+                    t0, t1, t2, t3, t4, t5, t6, t7, t8 = (ka[0], ka[1], ka[2], ka[3], ka[4], ka[5], ka[6], ka[7], ka[8])
                     for b in range(batch):
                         qa[b] = (rew[b] + t0[b] * s0[b] + t1[b] * s1[b] + t2[b] * s2[b] + t3[b] * s3[b]
                                  + t4[b] * s4[b] + t5[b] * s5[b] + t6[b] * s6[b] + t7[b] * s7[b] + t8[b] * s8[b])
                 else:
-                    ka, pk = kern[a], p if per_cell else 0
-                    k0, k1, k2, k3, k4, k5, k6, k7, k8 = (ka[0, pk, 0], ka[1, pk, 0], ka[2, pk, 0], ka[3, pk, 0],
-                                                          ka[4, pk, 0], ka[5, pk, 0], ka[6, pk, 0], ka[7, pk, 0],
-                                                          ka[8, pk, 0])
+                    ka = kern[p if per_cell else 0, a]
+                    k0, k1, k2, k3, k4, k5, k6, k7, k8 = (ka[0, 0], ka[1, 0], ka[2, 0], ka[3, 0], ka[4, 0], ka[5, 0],
+                                                          ka[6, 0], ka[7, 0], ka[8, 0])
                     for b in range(batch):
                         qa[b] = (rew[b] + k0 * s0[b] + k1 * s1[b] + k2 * s2[b] + k3 * s3[b] + k4 * s4[b]
                                  + k5 * s5[b] + k6 * s6[b] + k7 * s7[b] + k8 * s8[b])
@@ -111,8 +299,8 @@ def vi_forward(reward, kern, nb, k, values, best, q_out):  # pragma: no cover - 
                 dst = values[it % nvals, p]
                 for b in range(batch):
                     dst[b] = vm[b]
-                if keep:
-                    arg = best[it - 1, p]
+                if nbest > 0:
+                    arg = best[(it - 1) % nbest, p]
                     for b in range(batch):
                         arg[b] = am[b]
 
@@ -131,7 +319,7 @@ def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, gra
     """
     num_actions, cells, batch = grad_q.shape
     k = values.shape[0]
-    per_lane, per_cell = kern.shape[3] > 1, kern.shape[2] > 1
+    per_lane, per_cell = kern.shape[3] > 1, kern.shape[0] > 1
     for a in range(num_actions):
         for p in range(cells):
             for b in range(batch):
@@ -153,11 +341,11 @@ def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, gra
             for n in range(9):
                 d_row = dv[nb[n, p]]
                 if per_lane:
-                    k_row = kern[a, n, p]
+                    k_row = kern[p, a, n]
                     for b in range(batch):
                         d_row[b] += k_row[b] * g_row[b]
                 else:
-                    kn = kern[a, n, p if per_cell else 0, 0]
+                    kn = kern[p if per_cell else 0, a, n, 0]
                     for b in range(batch):
                         d_row[b] += kn * g_row[b]
         # table gradient: each lane adds to 45 different entries in turn, so the adds pipeline

@@ -106,15 +106,15 @@ def _fused_forward(ctx, reward, table, classes, height, width, k, keep):
     num_actions, cells, batch = reward.shape
     table_np, classes_np = table.detach().numpy(), classes.numpy()
     if table.shape[0] == 1:  # QMDP-Net: one kernel per action everywhere
-        kern = table_np[0].reshape(num_actions, 9, 1, 1)
+        kern = table_np[0].reshape(1, num_actions, 9, 1)
     elif bool((classes == classes[:, :1]).all()):  # one map for the whole batch (e.g. a realistic map's scenarios)
-        kern = kernels.cell_kernels(table_np, np.ascontiguousarray(classes_np[:, :1]))  # (A, 9, P, 1)
+        kern = kernels.cell_kernels(table_np, np.ascontiguousarray(classes_np[:, :1]))  # (P, A, 9, 1)
     else:
-        kern = kernels.cell_kernels(table_np, classes_np)  # (A, 9, P, B)
+        kern = kernels.cell_kernels(table_np, classes_np)  # (P, A, 9, B)
     values = np.empty((k if keep else 2, cells + 1, batch), table_np.dtype)
     values[:, cells] = 0  # the out-of-grid row every tap outside the map reads
     values[0] = 0  # V_0 (never read: Q_1 = R)
-    best = np.zeros((k - 1 if keep else 0, cells, batch), np.int8)
+    best = np.empty((k - 1 if keep else 1, cells, batch), np.int8)  # one scratch row when not kept
     q_out = torch.empty_like(reward)
     kernels.vi_forward(reward.detach().numpy(), kern, neighbour_index(height, width, reward.device).numpy(), k, values,
                        best, q_out.numpy())
