@@ -66,6 +66,24 @@ def test_fused_value_iteration_on_one_map_for_the_whole_batch():
         torch.testing.assert_close(fused, tensor, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("num_actions", [3, 5])
+@pytest.mark.parametrize("k", [1, 2, 9])
+def test_fused_value_iteration_for_any_action_count(num_actions, k):
+    # A = 5 (both networks) takes the one-pass-per-cell kernel, other A the per-action loop: both agree with the
+    # tensor ops, for shared kernels, per-lane kernels and one map for the whole batch
+    g = torch.Generator().manual_seed(num_actions + k)
+    maps = random_maps(3, 5, 6, seed=k)
+    for num_classes, classes in ((1, torch.zeros(3, 5, 6, dtype=torch.long)), (16, class_map(maps, 1)),
+                                 (16, class_map(maps[:1], 1).expand(3, 5, 6))):
+        reward = torch.randn(3, num_actions, 5, 6, generator=g, dtype=torch.float64).requires_grad_()
+        table = torch.softmax(torch.randn(num_classes, num_actions, 9, generator=g, dtype=torch.float64), -1)
+        table.requires_grad_()
+        out = vi_both_backends(reward, table, classes, k, torch.randn(3, num_actions, 5, 6, generator=g,
+                                                                        dtype=torch.float64))
+        for fused, tensor in zip(out["fused"], out["tensor"]):
+            torch.testing.assert_close(fused, tensor, rtol=1e-12, atol=1e-12)
+
+
 def test_fused_value_iteration_is_bitwise_repeatable():
     g = torch.Generator().manual_seed(0)
     reward = torch.randn(8, 5, 7, 7, generator=g).requires_grad_()
