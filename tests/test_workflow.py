@@ -23,16 +23,20 @@ CONFIGS = ROOT / "workflow" / "configs"
 SCHEMA = ROOT / "workflow" / "schemas" / "config.schema.yaml"
 MAPS = ("intel_lab", "fr079", "hospital")
 
-# Jobs per rule of the paper config (SPEC §3, §5-§7):
-#   train: 5 Table 1 domains x 2 networks + 2 extra Table 2 sizes x 2 networks (2,000 envs reuses Table 1);
-#   data: grid10_d, grid10_s x 3 sizes, maze9_s (also trains V1), dynmaze_v2;
-#   scenarios: 5 domains + 3 maps x D/S; networks evaluated: Table 1 5 x 2 x (converged + snapshot),
-#   Table 2 2 x 2 extra, Table 3 6 x 2.
-PAPER_JOBS = {"ingest_map": 3, "generate_dataset": 6, "generate_scenarios": 11, "train_policy": 14,
-              "evaluate_expert": 5, "evaluate_policy": 36, "aggregate_results": 1, "render_tables": 1, "all": 1}
-# table3.map_source both (the smoke config): Intel and 079 twice (LIDAR ingestion and the authors' map), the
-# Hospital once (its only source): 2 more maps, 4 more scenario sets, 4 x 2 more Table 3 evaluations.
-BOTH_JOBS = dict(PAPER_JOBS, ingest_map=5, generate_scenarios=15, evaluate_policy=44)
+# Jobs per rule of the paper config (SPEC §3, §5-§7; seeds [0, 1, 2], table2.seeds [0]):
+#   train: 5 Table 1 domains x 2 networks x 3 seeds + 2 extra Table 2 sizes x 2 networks x 1 seed (2,000 envs
+#   reuses Table 1's seed 0);
+#   data: (grid10_d, grid10_s, maze9_s (also trains V1), dynmaze_v2) x 3 seeds + grid10_s x 2 extra sizes;
+#   scenarios: 5 domains + 3 maps x D/S; networks evaluated: Table 1 5 x 2 x (converged + snapshot) x 3 seeds,
+#   Table 2 2 x 2 extra, Table 3 6 x 2 x 3 seeds.
+PAPER_JOBS = {"ingest_map": 3, "generate_dataset": 14, "generate_scenarios": 11, "train_policy": 34,
+              "evaluate_expert": 5, "evaluate_policy": 100, "aggregate_results": 1, "render_tables": 1, "all": 1}
+# The same experiments on one seed (quick, smoke: seeds [0], table2.seeds null): 14 trainings, 6 datasets,
+# 36 network evaluations.
+ONE_SEED_JOBS = dict(PAPER_JOBS, generate_dataset=6, train_policy=14, evaluate_policy=36)
+# table3.map_source both (smoke): Intel and 079 twice (LIDAR ingestion and the authors' map), the Hospital once
+# (its only source): 2 more maps, 4 more scenario sets, 4 x 2 more Table 3 evaluations.
+BOTH_JOBS = dict(ONE_SEED_JOBS, ingest_map=5, generate_scenarios=15, evaluate_policy=44)
 
 
 def load_yaml(path: Path) -> dict:
@@ -163,7 +167,7 @@ def test_paper_dag_job_counts_and_paths(workdir):
 def test_reduced_dags(workdir, name):
     res = snakemake(workdir, "-n", "-p", "--configfile", f"workflow/configs/{name}.yaml")
     # same experiments, smaller; smoke runs Table 3 on both map sources
-    assert job_counts(res.stdout) == (BOTH_JOBS if name == "smoke" else PAPER_JOBS)
+    assert job_counts(res.stdout) == (BOTH_JOBS if name == "smoke" else ONE_SEED_JOBS)
     assert f"results/{name}/tables/comparison.md" in res.stdout
     assert "results/paper/" not in res.stdout  # a --configfile replaces the paper config
 
@@ -181,8 +185,8 @@ def variant_config(workdir: Path, name: str, **changes) -> str:
 def test_several_seeds_multiply_the_runs(workdir):
     res = snakemake(workdir, "-n", "--configfile", variant_config(workdir, "seeds3", seeds=[0, 1, 2]))
     counts = job_counts(res.stdout)
-    assert counts["train_policy"] == 3 * PAPER_JOBS["train_policy"]
-    assert counts["generate_dataset"] == 3 * PAPER_JOBS["generate_dataset"]
+    assert counts["train_policy"] == 3 * ONE_SEED_JOBS["train_policy"]  # table2.seeds null: all tables
+    assert counts["generate_dataset"] == 3 * ONE_SEED_JOBS["generate_dataset"]
     assert counts["generate_scenarios"] == BOTH_JOBS["generate_scenarios"]  # one evaluation set for all seeds
     assert counts["evaluate_expert"] == BOTH_JOBS["evaluate_expert"]
 
@@ -193,7 +197,7 @@ def test_map_source_selects_table3s_grids(workdir):
     t3 = load_yaml(CONFIGS / "smoke.yaml")["table3"]
     lidar = snakemake(workdir, "-n", "-p", "--configfile",
                       variant_config(workdir, "lidar", table3=dict(t3, map_source="lidar"))).stdout
-    assert job_counts(lidar) == PAPER_JOBS
+    assert job_counts(lidar) == ONE_SEED_JOBS
     for name in ("intel_lab", "fr079", "hospital"):
         assert f"--spec maps/radish/{name}.json" in lidar
     assert "_authors" not in lidar

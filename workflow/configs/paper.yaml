@@ -3,7 +3,7 @@
 run: paper
 radish_dir: maps/radish/cache  # git-ignored; missing images are downloaded from the pinned addresses in maps/radish/*.json and sha256-checked
 device: auto          # "cuda" also requests a GPU for train_policy (slurm profile)
-seeds: [0]            # the paper reports one run per network; more seeds -> mean +- 95% CI
+seeds: [0, 1, 2]      # the paper reports one run per network; one seed swings a Grid D cell by up to 20 points (docs/training.md), so Tables 1 and 3 report mean +- 95% CI over 3
 per_env: 5            # successful expert trajectories per environment
 tables: [table1, table2, table3]
 
@@ -14,6 +14,7 @@ table1:               # 2,000 envs x 5 = 10,000 trajectories per domain
 table2:               # Grid 10x10 S with 2,000 / 10,000 / 50,000 trajectories; 2,000 envs reuses Table 1
   domain: grid10_s
   envs: [400, 2000, 10000]
+  seeds: [0]           # Table 2 on one seed (50,000-trajectory runs cost 5x per epoch); null = the global seeds
 
 table3:               # converged Grid D / Grid S models on the realistic maps, 25 trials each
   maps: [intel_lab, fr079, hospital]
@@ -34,6 +35,7 @@ train:
   snapshot_epoch_by_domain:
     dynmaze_v2: {qmdpnet: 250, transnet: 50}
   batch_size: 100          # BPTT streams (QN)
+  curriculum: {qmdpnet: [100], transnet: [100]}   # one stage, as QN's train.py, LCI and the paper's Time column (docs/training.md, "Training recipe")
   exact_belief: false
 
 eval:                 # 100 fresh envs x 5 = 500 scenarios per domain, from another seed

@@ -16,6 +16,7 @@ table1:
 table2:
   domain: grid10_s
   envs: [40, 200, 1000]
+  seeds: null
 
 table3:
   maps: [intel_lab, fr079, hospital]
@@ -36,6 +37,7 @@ train:
   snapshot_epoch_by_domain:
     dynmaze_v2: {qmdpnet: 200, transnet: 50}
   batch_size: 100          # BPTT streams (QN)
+  curriculum: {qmdpnet: [100], transnet: [100]}   # one stage (SPEC Q4 default; decision and evidence: docs/training.md "Training recipe")
   exact_belief: false
 
 eval:

@@ -14,6 +14,7 @@ table1:
 table2:
   domain: grid10_s
   envs: [10, 20, 40]
+  seeds: null
 
 table3:
   maps: [intel_lab, fr079, hospital]
@@ -34,6 +35,7 @@ train:
   snapshot_epoch_by_domain:
     dynmaze_v2: {qmdpnet: 2, transnet: 1}
   batch_size: 10           # an epoch needs >= batch_size blocks of 4 steps
+  curriculum: {qmdpnet: [100], transnet: [100]}   # one stage (SPEC Q4 default; decision and evidence: docs/training.md "Training recipe")
   exact_belief: false
 
 eval:

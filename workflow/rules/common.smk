@@ -138,16 +138,21 @@ def ntraj_of(envs):
     return envs * PER_ENV
 
 
+def table2_seeds():
+    """Seeds of Table 2's runs: table2.seeds, or the global seeds when it is null."""
+    return config["table2"]["seeds"] if config["table2"]["seeds"] is not None else SEEDS
+
+
 def train_runs():
-    """(domain, ntraj) of every network run the configured tables evaluate (each for both models and all seeds)."""
+    """(domain, ntraj, seed) of every network run the configured tables evaluate (each for both models)."""
     n_main = ntraj_of(config["table1"]["envs"])
     runs = set()
     if "table1" in TABLES:
-        runs |= {(model_domain(d), n_main) for d in config["table1"]["domains"]}
+        runs |= {(model_domain(d), n_main, s) for d in config["table1"]["domains"] for s in SEEDS}
     if "table2" in TABLES:
-        runs |= {(config["table2"]["domain"], ntraj_of(e)) for e in config["table2"]["envs"]}
+        runs |= {(config["table2"]["domain"], ntraj_of(e), s) for e in config["table2"]["envs"] for s in table2_seeds()}
     if "table3" in TABLES:
-        runs |= {(config["table3"]["models"][v], n_main) for v in VARIANTS}
+        runs |= {(config["table3"]["models"][v], n_main, s) for v in VARIANTS for s in SEEDS}
     return sorted(runs)
 
 
@@ -256,7 +261,7 @@ def aggregate_entries():
         for envs in config["table2"]["envs"]:
             n = ntraj_of(envs)
             for model in MODELS:
-                for seed in SEEDS:
+                for seed in table2_seeds():
                     best = network_eval(d, d, model, n, seed, "best")
                     out.append((_entry("table2", f"{d}_n{n}", model, "converged", seed, best), [best]))
     if "table3" in TABLES:
@@ -296,7 +301,7 @@ def input_targets():
     """What `snakemake inputs` builds: every dataset and scenario set (and, through them, map) of this config.
     They are not committed (docs/workflow.md, "Chunked runs"): a fresh clone regenerates them, same bytes."""
     datasets = {
-        f"{RESULTS}/data/{train_data_domain(d)}/train_n{n}_s{s}.npz" for d, n in train_runs() for s in SEEDS
+        f"{RESULTS}/data/{train_data_domain(d)}/train_n{n}_s{s}.npz" for d, n, s in train_runs()
     }
     return sorted(datasets) + [f"{RESULTS}/scenarios/{scen}.npz" for scen in scenario_sets()]
 

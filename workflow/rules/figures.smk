@@ -27,14 +27,12 @@ _FIGURE_RUNS = train_runs()
 
 FIGURE_TARGETS = [
     f"{FIGURES}/kernels/{domain}/n{ntraj}/s{seed}/{which}{ext}"
-    for domain, ntraj in sorted(_FIGURE_RUNS)
-    for seed in SEEDS
+    for domain, ntraj, seed in _FIGURE_RUNS
     for which in KERNEL_SETS
     for ext in (".png", ".pdf", "_sheet.png")
 ] + [
     f"{FIGURES}/curves/{domain}/n{ntraj}/s{seed}{ext}"
-    for domain, ntraj in sorted(_FIGURE_RUNS)
-    for seed in SEEDS
+    for domain, ntraj, seed in _FIGURE_RUNS
     for ext in (".png", ".pdf")
 ]
 if "table1" in TABLES and "dynmaze_v2" in config["table1"]["domains"]:

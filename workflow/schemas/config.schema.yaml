@@ -53,7 +53,7 @@ properties:
     items: {type: integer, minimum: 0}
     minItems: 1
     uniqueItems: true
-    default: [0]
+    default: [0, 1, 2]
   per_env:
     description: Successful expert trajectories per training environment (SPEC section 3).
     type: integer
@@ -98,6 +98,13 @@ properties:
         uniqueItems: true
         minItems: 1
         default: [400, 2000, 10000]
+      seeds:
+        description: "Seeds of Table 2's runs; null = the global seeds. The paper config runs Table 2 on one seed (its 50,000-trajectory runs cost 5x an epoch); the size equal to table1.envs then reports that seed of Table 1's runs."
+        type: ["array", "null"]
+        items: {type: integer, minimum: 0}
+        minItems: 1
+        uniqueItems: true
+        default: [0]
 
   table3:
     type: object
