@@ -107,9 +107,10 @@ def chunked(tmp_path_factory) -> dict:
 
     c = tmp / "C"
     git("clone", "-q", str(b), str(c), cwd=tmp)
+    # the target goes first: after --config every further word would be read as a config entry
     smk = [sys.executable, "-m", "snakemake", "-j2", "--configfile", CONFIG, "--config", f"radish_dir={RADISH}"]
-    steps = [smk + ["inputs"], [sys.executable, "-m", "transnet", "store", "restore", "--run", "smoke"],
-             smk + ["-n", "all"]]
+    steps = [smk[:3] + ["inputs"] + smk[3:], [sys.executable, "-m", "transnet", "store", "restore", "--run", "smoke"],
+             smk[:3] + ["-n", "all"] + smk[3:]]
     out["chunk3"] = [subprocess.run(s, cwd=c, env=env(), capture_output=True, text=True, timeout=900) for s in steps]
     out["A"], out["B"] = a, b
     return out
@@ -183,7 +184,7 @@ def test_weights_logs_and_evaluations_equal_one_uninterrupted_run(chunked, smoke
     snapshots = sorted(p.relative_to(one) for p in one.glob("models/**/snapshots/epoch_*.pt"))
     assert snapshots and all(_weights(chunks / rel) == _weights(one / rel) for rel in snapshots)
     summaries = sorted(p.relative_to(one) for p in one.glob("eval/**/summary.csv"))
-    assert len(summaries) == 5 + 36
+    assert len(summaries) == 5 + 44  # 5 expert rows, 44 network evaluations (smoke: Table 3 on both map sources)
     for rel in summaries:
         assert _csv_without(chunks / rel, "train_seconds") == _csv_without(one / rel, "train_seconds"), rel
         episodes = rel.parent / "episodes.csv"
