@@ -5,7 +5,9 @@
 #
 # DEADLINE: a Unix time, a duration from now (90m, 5h) or "none". KEY=VALUE pairs go to every snakemake
 # call's --config (e.g. radish_dir=../shared/radish, stop_after_epochs=1). SNAKEMAKE_ARGS (default
-# "--cores all") adds options. Run it in the repository root; then commit paper_tables/RUN/.
+# "--cores all") adds options to every call. CHUNK_PRIORITY (space-separated outputs, e.g. the Table 1
+# models first) is passed as --prioritize to step 3 only: in step 1 it would pull those jobs into the
+# input step, which runs without the deadline. Run it in the repository root; then commit paper_tables/RUN/.
 #
 #   1. snakemake inputs            regenerate the datasets and scenario sets (not committed; same bytes)
 #   2. store restore               the committed state of finished and unfinished jobs, newer than 1.
@@ -44,7 +46,12 @@ snakemake "${smk[@]}" inputs "${common[@]}" "${items[@]}"
 python -m transnet store restore --run "$run"
 mapfile -d '' items3 < <(with_config "$@" "${deadline_item[@]}")
 status=0
-snakemake "${smk[@]}" all "${common[@]}" --keep-going "${items3[@]}" || status=$?
+prio=()
+if [[ -n ${CHUNK_PRIORITY:-} ]]; then
+    read -r -a prio_targets <<< "$CHUNK_PRIORITY"
+    prio=(--prioritize "${prio_targets[@]}")
+fi
+snakemake "${smk[@]}" all "${prio[@]}" "${common[@]}" --keep-going "${items3[@]}" || status=$?
 snakemake "${smk[@]}" pending_tables --forcerun pending_tables "${common[@]}" "${items[@]}"
 python -m transnet store save --run "$run" --configfile "$configfile"
 if [[ $status -eq 0 ]]; then
