@@ -9,7 +9,7 @@ import torch
 from transnet.models import ModelConfig, build_model
 from transnet.models import backend as kernel_backend
 from transnet.models.belief_filter import filter_beliefs
-from transnet.models.patches import distinct_patches, patch_columns
+from transnet.models.patches import distinct_patches, gather_columns, patch_columns
 from transnet.models.transition import class_map
 from transnet.models.value_iteration import value_iteration
 from test_models import random_maps  # tests/ is on sys.path (pytest prepends a test file's directory)
@@ -179,6 +179,22 @@ def test_fused_distinct_patches_fall_back_to_one_row_per_cell():
 
 
 # --- the choice -----------------------------------------------------------------------------------------------
+
+def test_fused_column_gather_equals_index_select_bitwise():
+    # f_R / f_Z rows gathered back to the cells: same values and, summed in the same order, the same gradient bits
+    g = torch.Generator().manual_seed(3)
+    rows = torch.randn(1044, 17, generator=g, requires_grad=True)  # (U, O), gathered from its transpose (strided)
+    index = torch.randint(0, 1044, (10000,), generator=g)
+    upstream = torch.randn(17, 10000, generator=g)
+    fused = gather_columns(rows.t(), index)
+    (grad_fused,) = torch.autograd.grad(fused, rows, upstream)
+    ref = rows.t().index_select(1, index)
+    (grad_ref,) = torch.autograd.grad(ref, rows, upstream)
+    assert fused.is_contiguous() and torch.equal(fused, ref)
+    assert torch.equal(grad_fused, grad_ref)
+    assert torch.autograd.gradcheck(lambda s: gather_columns(s, index[:50] % 7),
+                                    (torch.randn(3, 7, dtype=torch.float64, requires_grad=True),))
+
 
 def test_backend_choice_is_checked(monkeypatch):
     x = torch.zeros(2, 3)

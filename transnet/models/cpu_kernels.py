@@ -10,6 +10,8 @@ their autograd nodes, not by arithmetic: fused, a training step takes about half
   the summation-by-parts backward). Per iteration one pass over the cells instead of 6-10 ops.
 * ``filter_forward``/``filter_backward``: ``belief_filter.filter_beliefs`` over a BPTT block.
 * ``distinct_patch_rows``: ``patches.distinct_patches`` with a hash table instead of a sort.
+* ``gather_columns``/``scatter_add_columns``: ``patches.gather_columns`` (f_R and f_Z of the distinct patches
+  gathered back to every cell) and its backward.
 
 Layout is cell-major: (..., P, B) with the batch lane b innermost, so LLVM vectorises every lane loop;
 those loops have no branches (a fused loop with the max inside does not vectorise and is ~10x slower).
@@ -577,3 +579,25 @@ def distinct_patch_rows(x):  # pragma: no cover - compiled
                 if 0 <= ii < height and 0 <= jj < width:
                     patches[r, c * 9 + n] = x[bi, c, ii, jj]
     return True, patches, inverse.reshape(batch, cells)
+
+
+# -- gathering patch results back to the cells ----------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def gather_columns(src, index, out):  # pragma: no cover - compiled
+    """out[r, x] = src[r, index[x]]: src (R, U), index (X,) int64 in [0, U), out (R, X)."""
+    for r in range(src.shape[0]):
+        s, o = src[r], out[r]
+        for x in range(index.shape[0]):
+            o[x] = s[index[x]]
+
+
+@njit(cache=True, nogil=True)
+def scatter_add_columns(grad, index, out):  # pragma: no cover - compiled
+    """out[r, index[x]] += grad[r, x], x ascending (the order of ``index_add_`` on one thread, so the same bits):
+    grad (R, X), index (X,), out (R, U) (added to, pass zeros)."""
+    for r in range(grad.shape[0]):
+        g, o = grad[r], out[r]
+        for x in range(index.shape[0]):
+            o[index[x]] += g[x]

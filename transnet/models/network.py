@@ -32,7 +32,7 @@ from torch import nn
 from transnet.errors import TransnetError
 from transnet.models.belief_filter import filter_beliefs
 from transnet.models.config import ModelConfig
-from transnet.models.patches import distinct_patches
+from transnet.models.patches import distinct_patches, gather_columns
 from transnet.models.transition import TransitionModel
 from transnet.models.value_iteration import value_iteration_cell_major
 
@@ -178,13 +178,13 @@ class PlannerFilterNet(nn.Module):
         z_rows = self.f_z(patches[:, :9 * self.cfg.image_channels])  # (U, O)
         cells = height * width
         # value iteration works cell-major (A, P, B); gather R straight into that layout
-        reward = r_rows.t().index_select(1, inverse.t().reshape(-1)).view(-1, cells, batch)
+        reward = gather_columns(r_rows.t(), inverse.t().reshape(-1)).view(-1, cells, batch)
         classes = self.transition.classes(image)  # (B, H, W)
         q = value_iteration_cell_major(reward, self.transition.planner_table(), classes.view(batch, cells).t(),
                                        height, width, k)
         # Z gathered channel-first, (O, B*P), and viewed as (B, O, H, W): the observation weighting is then the fast
         # bmm shape (1, O) @ (O, P) per episode ((P, O) @ (O, 1) is ~6x slower), with no transposing copy
-        z = z_rows.t().contiguous().index_select(1, inverse.view(-1)).view(-1, batch, height, width).transpose(0, 1)
+        z = gather_columns(z_rows.t(), inverse.view(-1)).view(-1, batch, height, width).transpose(0, 1)
         return PlanContext(q=q.permute(2, 0, 1).reshape(batch, -1, height, width).contiguous(), z=z, classes=classes,
                            filter_kernels=self.transition.filter_table().contiguous())
 

@@ -52,3 +52,35 @@ def distinct_patches(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             return (digits % base).to(x.dtype), inverse
     cols = patch_columns(x)
     return cols, torch.arange(cols.shape[0], device=x.device).view(batch, height * width)
+
+
+class _GatherColumns(torch.autograd.Function):
+    """``src.index_select(1, index)`` and its backward (an index_add over columns) as fused CPU loops: the same
+    values and, summing in the same order, the same bits. At training size (R = 5 or 17 rows, U ~ 1,000 patches,
+    X = 10,000 cells) about half the time of ``index_select`` and its autograd backward on a strided input."""
+
+    @staticmethod
+    def forward(ctx, src, index):
+        # src (R, U) any strides, index (X,) long -> (R, X)
+        src_c = src.detach().contiguous()
+        out = src_c.new_empty(src_c.shape[0], index.shape[0])
+        cpu_kernels().gather_columns(src_c.numpy(), index.numpy(), out.numpy())
+        ctx.save_for_backward(index)
+        ctx.columns = src.shape[1]
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        index, = ctx.saved_tensors
+        grad_src = grad.new_zeros(grad.shape[0], ctx.columns)
+        cpu_kernels().scatter_add_columns(grad.contiguous().numpy(), index.numpy(), grad_src.numpy())
+        return grad_src, None
+
+
+def gather_columns(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """src (R, U), index (X,) long -> src[:, index] (R, X), differentiable in ``src``. Fused on CPU (``backend``);
+    ``index_select`` elsewhere."""
+    index = index.reshape(-1)
+    if use_fused(src):
+        return _GatherColumns.apply(src, index.contiguous())
+    return src.index_select(1, index)
