@@ -28,7 +28,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from transnet.data.format import TrajectoryDataset, write_dataset  # noqa: E402
 from transnet.training.config import RuntimeConfig, TrainConfig  # noqa: E402
-from transnet.training.optim import clip_grad_global_norm_  # noqa: E402
 from transnet.training.streams import gather_blocks  # noqa: E402
 from transnet.training.trainer import Trainer  # noqa: E402
 
@@ -94,8 +93,7 @@ def main() -> None:
             loss = s / (cfg.batch_size * cfg.bptt_steps)
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            clip_grad_global_norm_(model.parameters(), cfg.clip_norm)
-            opt.step()
+            opt.clipped_step(cfg.clip_norm)  # as the trainer
             belief = belief.detach()
             sync(dev)
             times.append(time.perf_counter() - t0)

@@ -155,6 +155,34 @@ def test_clip_global_norm_like_tf():
     assert torch.equal(a.grad, torch.tensor([0.3, 0.0])) and torch.equal(b.grad, torch.tensor([0.4]))
 
 
+def test_clipped_step_equals_clip_then_step_bitwise_across_a_state_roundtrip():
+    # the trainer's fused path (flat buffers) against the two reference calls, on a real network's 16 tensors,
+    # with clipping active and not, and after load_state_dict (which replaces the state tensors)
+    import copy
+
+    from transnet.models import ModelConfig, build_model
+    ref, fast = build_model(ModelConfig(), seed=0), build_model(ModelConfig(), seed=0)
+    opt_ref = TF1RMSProp(ref.parameters(), lr=1e-3, decay=0.9, momentum=0.5)
+    opt_fast = TF1RMSProp(fast.parameters(), lr=1e-3, decay=0.9, momentum=0.5)
+    g = torch.Generator().manual_seed(0)
+    for step, scale in enumerate([10.0, 0.01, 3.0, 0.1, 5.0]):
+        for p, q in zip(ref.parameters(), fast.parameters()):
+            p.grad = torch.randn(p.shape, generator=g) * scale
+            q.grad = p.grad.clone()
+        n_ref = clip_grad_global_norm_(ref.parameters(), 1.0)
+        opt_ref.step()
+        n_fast = opt_fast.clipped_step(1.0)
+        assert torch.equal(n_ref, n_fast)
+        for p, q in zip(ref.parameters(), fast.parameters()):
+            assert torch.equal(p, q)
+        if step == 2:  # resume: a fresh optimiser from the saved state
+            opt_fast = TF1RMSProp(fast.parameters(), lr=1e-3, decay=0.9, momentum=0.5)
+            opt_fast.load_state_dict(copy.deepcopy(opt_ref.state_dict()))  # as from a file: no shared tensors
+    for p, q in zip(ref.parameters(), fast.parameters()):
+        assert torch.equal(opt_ref.state[p]["ms"], opt_fast.state[q]["ms"])
+        assert torch.equal(opt_ref.state[p]["mom"], opt_fast.state[q]["mom"])
+
+
 # --- schedule -------------------------------------------------------------------------------------
 
 def test_schedule_follows_scripted_losses():

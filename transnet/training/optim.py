@@ -56,6 +56,56 @@ class TF1RMSProp(torch.optim.Optimizer):
             torch._foreach_sub_(params, mom)
         return loss
 
+    @torch.no_grad()
+    def clipped_step(self, clip_norm: float) -> torch.Tensor:
+        """``clip_grad_global_norm_`` then ``step`` on this optimiser's parameters, with the same bits, in a
+        handful of ops on flat buffers instead of ~10 per parameter tensor (our networks have 16 small ones,
+        ~8,000 weights, and per-op overhead was ~0.6 ms of a ~10 ms training step). The gradients are copied
+        into one flat buffer and clipped there: ``p.grad`` is left unscaled. Returns the global norm before
+        clipping. Falls back to the two calls when a parameter has no gradient or there are several groups."""
+        params = [p for group in self.param_groups for p in group["params"]]
+        if len(self.param_groups) != 1 or any(p.grad is None for p in params):
+            norm = clip_grad_global_norm_(params, clip_norm)
+            self.step()
+            return norm
+        group = self.param_groups[0]
+        lr, rho, mu, eps = group["lr"], group["decay"], group["momentum"], group["epsilon"]
+        ms, mom, views = self._flat_state(params)
+        g = torch.cat([p.grad.reshape(-1) for p in params])
+        # per-tensor norms as clip_grad_global_norm_ computes them (same elements, same order), then the global one
+        norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(v) for v in g.split(self._sizes)]))
+        g.mul_(clip_norm / torch.clamp(norm, min=clip_norm))
+        ms.mul_(rho).addcmul_(g, g, value=1.0 - rho)
+        denom = torch.add(ms, eps).sqrt_()
+        mom.mul_(mu).addcdiv_(g, denom, value=lr)
+        torch._foreach_sub_(params, views)
+        return norm
+
+    def _flat_state(self, params):
+        """(ms, mom) as flat buffers and the per-parameter views of mom; ``self.state`` holds views into them
+        (so ``state_dict`` is unchanged). Rebuilt after ``load_state_dict``, which replaces the state tensors."""
+        flat = getattr(self, "_flat", None)
+        if flat is not None and flat[0] == [id(p) for p in params]:
+            return flat[1], flat[2], flat[3]
+        self._sizes = [p.numel() for p in params]
+        if all(self.state[p] for p in params):
+            ms = torch.cat([self.state[p]["ms"].reshape(-1) for p in params])
+            mom = torch.cat([self.state[p]["mom"].reshape(-1) for p in params])
+        else:
+            ms = torch.cat([torch.ones_like(p).reshape(-1) for p in params])  # TF1: the accumulator starts at 1
+            mom = torch.cat([torch.zeros_like(p).reshape(-1) for p in params])
+        mom_views = []
+        for p, m_view, u_view in zip(params, ms.split(self._sizes), mom.split(self._sizes)):
+            self.state[p]["ms"] = m_view.view_as(p)
+            self.state[p]["mom"] = u_view.view_as(p)
+            mom_views.append(self.state[p]["mom"])
+        self._flat = ([id(p) for p in params], ms, mom, mom_views)
+        return ms, mom, mom_views
+
+    def load_state_dict(self, state_dict) -> None:
+        super().load_state_dict(state_dict)
+        self._flat = None  # the loaded state tensors are new: rebind the flat buffers on the next step
+
     def set_lr(self, lr: float) -> None:
         for group in self.param_groups:
             group["lr"] = lr

@@ -38,7 +38,7 @@ from transnet.training import checkpoint as ckpt
 from transnet.training.config import (RuntimeConfig, TrainConfig, file_sha256, first_difference, identity,
                                       read_run_record, run_record)
 from transnet.training.data import TrajectoryData, load_dataset, split_by_env
-from transnet.training.optim import TF1RMSProp, clip_grad_global_norm_
+from transnet.training.optim import TF1RMSProp
 from transnet.training.schedule import PlateauSchedule
 from transnet.training.sessions import SessionLog
 from transnet.training.streams import (BlockBatches, TrainStreams, block_counts, effective_lengths,
@@ -321,8 +321,7 @@ class Trainer:
                     loss = s / (B * T)  # padded entries count in the denominator [QN]
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
-                    clip_grad_global_norm_(model.parameters(), cfg.clip_norm)
-                    opt.step()
+                    opt.clipped_step(cfg.clip_norm)  # clip_grad_global_norm_ + step, same bits, fewer ops
                     belief = belief.detach()  # carried across blocks without gradient
                     total += loss.detach()
                 train_loss = float(total) / n
