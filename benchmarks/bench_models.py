@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from transnet.models import ModelConfig, build_model
 from transnet.models.transition import class_map
-from transnet.training.optim import TF1RMSProp, clip_grad_global_norm_
+from transnet.training.optim import TF1RMSProp
 
 BATCH, STEPS, K, SIZE = 100, 4, 30, 10
 CHUNK = 5  # timed steps per model per turn
@@ -116,8 +116,7 @@ class Timer:
         loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), self.labels.reshape(-1))
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
-        clip_grad_global_norm_(self.model.parameters(), 1.0)
-        self.opt.step()
+        self.opt.clipped_step(1.0)  # clip_grad_global_norm_ + step, as the trainer
         if self.device.type == "cuda":
             torch.cuda.synchronize()
         if record:
