@@ -1,10 +1,11 @@
 # The paper's tables: tidy CSV of every reproduced number, LaTeX tables, and the comparison.
 
+# On a cluster every job with a command goes through the scheduler, the two table rules of `all` included
+# (seconds each), so that sacct sees the whole DAG; `all` and `inputs` run nothing, and `pending_tables`
+# (workflow/chunk.sh's step 4, from the finished jobs only) stays on the submitting machine.
 localrules:
     all,
     inputs,
-    aggregate_results,
-    render_tables,
     pending_tables,
 
 
