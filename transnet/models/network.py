@@ -33,7 +33,7 @@ from transnet.errors import TransnetError
 from transnet.models.belief_filter import filter_beliefs
 from transnet.models.config import ModelConfig
 from transnet.models.patches import distinct_patches
-from transnet.models.transition import TransitionModel
+from transnet.models.transition import build_transition
 from transnet.models.value_iteration import value_iteration_cell_major
 
 
@@ -46,6 +46,9 @@ class PlanContext:
     z: torch.Tensor  # (B, O, H, W) observation model f_Z, normalised over O (may be a strided view)
     classes: torch.Tensor  # (B, H, W) long state class of every cell (all 0 for QMDP-Net)
     filter_kernels: torch.Tensor  # (C, A, 9) belief-filter kernels (softmax over the 9 taps)
+    # transnet_learned: ``classes`` index this context's own (U, A, 9) table of mixed kernels (one row per distinct
+    # classifier patch of the batch), not a table shared by every plan; ``update`` then merges the tables
+    kernels_per_patch: bool = False
 
     _BATCHED = ("q", "z", "classes")
 
@@ -71,8 +74,15 @@ class PlanContext:
         where = torch.as_tensor(where, dtype=torch.long, device=self.q.device).view(-1)
         if other.batch_size != where.numel():
             raise ValueError(f"PlanContext.update: {where.numel()} rows selected, other has {other.batch_size}")
+        incoming = {name: getattr(other, name) for name in self._BATCHED}
+        if self.kernels_per_patch:  # append other's table; its rows' classes move past ours
+            incoming["classes"] = other.classes + self.filter_kernels.shape[0]
+            self.filter_kernels = torch.cat([self.filter_kernels, other.filter_kernels])
         for name in self._BATCHED:
-            setattr(self, name, getattr(self, name).index_copy(0, where, getattr(other, name)))
+            setattr(self, name, getattr(self, name).index_copy(0, where, incoming[name]))
+        if self.kernels_per_patch and self.filter_kernels.shape[0] > 4096:  # drop the rows no cell uses any more
+            used, remap = torch.unique(self.classes, return_inverse=True)
+            self.filter_kernels, self.classes = self.filter_kernels[used], remap.view_as(self.classes)
         return self
 
 
@@ -130,14 +140,15 @@ class ObservationWeights(nn.Module):
 
 
 class PlannerFilterNet(nn.Module):
-    """QMDP-Net (``cfg.kind == "qmdpnet"``) or TransNet (``"transnet"``); see the module docstring."""
+    """QMDP-Net (``cfg.kind == "qmdpnet"``), TransNet (``"transnet"``) or TransNet with a learned classifier
+    (``"transnet_learned"``); see the module docstring."""
 
     def __init__(self, cfg: ModelConfig, generator: torch.Generator | None = None):
         super().__init__()
         self.cfg = cfg
         channels = cfg.image_channels
         self.f_r = RewardModel(channels + 1, cfg.hidden, cfg.num_actions)  # input [image, goal]
-        self.transition = TransitionModel(cfg.num_actions, cfg.num_classes, cfg.max_feature)
+        self.transition = build_transition(cfg)
         self.f_z = ObservationModel(channels, cfg.hidden, cfg.num_obs_channels)
         self.f_o = ObservationWeights(4, cfg.num_obs_channels)
         self.f_pi = nn.Linear(cfg.num_actions, cfg.num_actions)
@@ -179,14 +190,14 @@ class PlannerFilterNet(nn.Module):
         cells = height * width
         # value iteration works cell-major (A, P, B); gather R straight into that layout
         reward = r_rows.t().index_select(1, inverse.t().reshape(-1)).view(-1, cells, batch)
-        classes = self.transition.classes(image)  # (B, H, W)
-        q = value_iteration_cell_major(reward, self.transition.planner_table(), classes.view(batch, cells).t(),
-                                       height, width, k)
+        classes, planner_table, filter_table = self.transition.kernels(image)  # (B, H, W), (C, A, 9), (C, A, 9)
+        q = value_iteration_cell_major(reward, planner_table, classes.view(batch, cells).t(), height, width, k)
         # Z gathered channel-first, (O, B*P), and viewed as (B, O, H, W): the observation weighting is then the fast
         # bmm shape (1, O) @ (O, P) per episode ((P, O) @ (O, 1) is ~6x slower), with no transposing copy
         z = z_rows.t().contiguous().index_select(1, inverse.view(-1)).view(-1, batch, height, width).transpose(0, 1)
         return PlanContext(q=q.permute(2, 0, 1).reshape(batch, -1, height, width).contiguous(), z=z, classes=classes,
-                           filter_kernels=self.transition.filter_table().contiguous())
+                           filter_kernels=filter_table.contiguous(),
+                           kernels_per_patch=self.cfg.kind == "transnet_learned")
 
     # -- filtering and acting ---------------------------------------------------------------------
 

@@ -15,9 +15,18 @@ own 9 taps only (``neighbourhoods`` + a per-cell kernel), |C| times less work th
 
 Shapes (batch first at this boundary): image/belief (B, H, W); classes (B, H, W) long;
 action (B,) long; tables (|C|, A, 9).
+
+Beyond the paper: ``LearnedTransitionModel`` (``transnet_learned``) replaces the hand-coded c(s) by a
+small CNN, the paper's own proposal (§3.1). Each cell gets p(c|s) over |C| learned classes and uses the
+mixed kernel sum_c p(c|s) K[a, c]. The mixing is done once per distinct classifier input patch of the
+batch, so it hands value iteration and the filter a (U, A, 9) table and a (B, H, W) index into it: the
+same "table + per-cell class" interface as TransNet (U ~ 300 distinct 3x3 patches on 10x10 grids, where
+TransNet has |C| = 16), and planner and filter run unchanged. Every module has ``kernels(image)``.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import nn
@@ -133,6 +142,156 @@ class TransitionModel(nn.Module):
     def filter_table(self) -> torch.Tensor:
         """(|C|, A, 9) filter kernels; see ``predict`` for how a tap is read."""
         return self._table(self.filter_logits)
+
+    def kernels(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """What planner and filter read: (classes (B, H, W) long, planner table (C, A, 9), filter table (C, A, 9));
+        the kernel of cell s for action a is table[classes[s], a]."""
+        return self.classes(image), self.planner_table(), self.filter_table()
+
+
+class _StraightThrough(torch.autograd.Function):
+    """Forward: the hard one-hot (exactly, so a hard assignment reproduces a per-class kernel bit for bit);
+    backward: the gradient goes to the soft probabilities as if they had been used."""
+
+    @staticmethod
+    def forward(ctx, soft, hard):
+        return hard
+
+    @staticmethod
+    def backward(ctx, grad):
+        return grad, None
+
+
+class LearnedTransitionModel(nn.Module):
+    """TransNet with a learned state classifier (``transnet_learned``; the paper's §3.1 proposal, beyond it).
+
+    Classifier: a k_c x k_c convolution of the map image (h_c units, ReLU) and a per-cell (1x1) layer to |C|
+    logits, softmax -> p(c|s). Out-of-grid cells read 1 (an obstacle), as in ``class_map``, so a 3x3
+    classifier sees exactly what c(s) is computed from (and more: the diagonal neighbours and the cell).
+    Kernels: ``planner_logits`` / ``filter_logits`` (9, A*|C|) as in ``TransitionModel``; a cell's kernel is
+    sum_c w(c|s) K[a, c] with w = p (``class_assignment`` "soft"), the one-hot of argmax p with the softmax's
+    gradient ("straight_through"), or straight-through Gumbel-softmax samples while training and the argmax
+    in eval ("gumbel"; one draw per distinct patch and step, from torch's global generator).
+
+    Parameters: k_c^2 h_c + h_c (conv) + h_c |C| + |C| (per-cell layer) + 2 * 9 A |C| (planner and filter
+    kernels). Names: ``transition.planner_logits``, ``transition.filter_logits``,
+    ``transition.classifier.conv0/conv1`` (PyTorch conv layouts).
+    """
+
+    def __init__(self, num_actions: int, num_classes: int, max_feature: int, kernel: int = 3, hidden: int = 32,
+                 assignment: str = "soft"):
+        super().__init__()
+        if kernel < 1 or kernel % 2 == 0:
+            raise TransnetError(f"learned classifier: kernel must be odd and >= 1, got {kernel}")
+        self.num_actions = num_actions
+        self.num_classes = num_classes
+        self.max_feature = max_feature
+        self.kernel_size = kernel
+        self.assignment = assignment
+        self.planner_logits = nn.Parameter(torch.empty(9, num_actions * num_classes))
+        self.filter_logits = nn.Parameter(torch.empty(9, num_actions * num_classes))
+        self.classifier = nn.Module()
+        self.classifier.conv0 = nn.Conv2d(1, hidden, kernel)
+        self.classifier.conv1 = nn.Conv2d(hidden, num_classes, 1)
+        self.reset_parameters()
+
+    def reset_parameters(self, generator: torch.Generator | None = None) -> None:
+        # kernels as TransNet's (SPEC §4.3); classifier layers as every other layer (truncated normal with std
+        # 1/sqrt(fan_in), zero biases)
+        for p in (self.planner_logits, self.filter_logits):
+            nn.init.trunc_normal_(p, mean=1 / 9, std=1 / 90, a=1 / 9 - 2 / 90, b=1 / 9 + 2 / 90, generator=generator)
+        for layer in (self.classifier.conv0, self.classifier.conv1):
+            std = 1 / math.sqrt(layer.weight[0].numel())
+            nn.init.trunc_normal_(layer.weight, mean=0.0, std=std, a=-2 * std, b=2 * std, generator=generator)
+            nn.init.zeros_(layer.bias)
+
+    # -- the classifier ------------------------------------------------------------------------------
+
+    def patches(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """image (B, H, W) -> (distinct k_c x k_c patches (U, k_c^2), row-major taps, padded with 1; inverse
+        (B, H, W) long, the row of each cell's patch). U = B*H*W when the image is not made of integers 0..M."""
+        if image.dim() != 3:
+            raise TransnetError(f"learned classes: expected an image batch (B, H, W), got shape {tuple(image.shape)}")
+        batch, height, width = image.shape
+        k, r = self.kernel_size, self.kernel_size // 2
+        padded = nn.functional.pad(image.unsqueeze(1), (r, r, r, r), value=1.0)
+        cols = nn.functional.unfold(padded, k).transpose(1, 2).reshape(batch * height * width, k * k)
+        base = self.max_feature + 1
+        if cols.numel() == 0 or k * k * math.log2(base) >= 62 or not bool(
+                torch.all((cols >= 0) & (cols <= self.max_feature) & (cols == cols.round()))):
+            return cols, torch.arange(cols.shape[0], device=image.device).view(batch, height, width)
+        weights = base ** torch.arange(k * k, device=image.device)
+        keys = (cols.round().long() * weights).sum(1)  # exact: integer digits
+        _, inverse = torch.unique(keys, return_inverse=True)
+        first = torch.empty(int(inverse.max()) + 1, dtype=torch.long, device=image.device)
+        first.scatter_(0, inverse, torch.arange(keys.numel(), device=image.device))  # any cell with the patch
+        return cols.index_select(0, first), inverse.view(batch, height, width)
+
+    def patch_logits(self, cols: torch.Tensor) -> torch.Tensor:
+        """(U, k_c^2) patches -> (U, |C|) class logits: the conv as a GEMM on each patch, ReLU, the 1x1 layer."""
+        c0, c1 = self.classifier.conv0, self.classifier.conv1
+        hidden = torch.addmm(c0.bias, cols, c0.weight.view(c0.out_channels, -1).t()).relu()
+        return torch.addmm(c1.bias, hidden, c1.weight.view(c1.out_channels, -1).t())
+
+    def patch_probabilities(self, cols: torch.Tensor) -> torch.Tensor:
+        """(U, k_c^2) -> (U, |C|) p(c|s), summing to 1 over c."""
+        return torch.softmax(self.patch_logits(cols), dim=1)
+
+    def assignment_weights(self, cols: torch.Tensor) -> torch.Tensor:
+        """(U, k_c^2) -> (U, |C|): the weights that mix the kernels (see the class docstring)."""
+        soft = self.patch_probabilities(cols)
+        if self.assignment == "soft":
+            return soft
+        if self.assignment == "gumbel" and self.training:
+            logits = self.patch_logits(cols)
+            gumbel = -torch.empty_like(logits).exponential_().log()
+            soft = torch.softmax(logits + gumbel, dim=1)
+        hard = nn.functional.one_hot(soft.argmax(1), self.num_classes).to(soft.dtype)
+        return _StraightThrough.apply(soft, hard)
+
+    def class_probabilities(self, image: torch.Tensor) -> torch.Tensor:
+        """image (B, H, W) -> p(c|s) (B, |C|, H, W)."""
+        cols, inverse = self.patches(image.to(self.planner_logits.dtype))
+        probs = self.patch_probabilities(cols)  # (U, C)
+        return probs[inverse].permute(0, 3, 1, 2)
+
+    def classes(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, H, W) image -> (B, H, W) long: the most probable learned class of every cell (figures, tables)."""
+        cols, inverse = self.patches(image.to(self.planner_logits.dtype))
+        return self.patch_probabilities(cols).argmax(1)[inverse]
+
+    # -- kernels ------------------------------------------------------------------------------------
+
+    def _table(self, logits: torch.Tensor) -> torch.Tensor:
+        probs = torch.softmax(logits, dim=0)
+        return probs.view(9, self.num_actions, self.num_classes).permute(2, 1, 0)
+
+    def planner_table(self) -> torch.Tensor:
+        """(|C|, A, 9) the planner kernels K[a, c] of the learned classes."""
+        return self._table(self.planner_logits)
+
+    def filter_table(self) -> torch.Tensor:
+        """(|C|, A, 9) the filter kernels K^F[a, c] of the learned classes."""
+        return self._table(self.filter_logits)
+
+    def mix(self, weights: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+        """weights (U, |C|), table (|C|, A, 9) -> (U, A, 9) = sum_c weights[u, c] table[c]."""
+        return (weights @ table.reshape(self.num_classes, -1)).view(-1, self.num_actions, 9)
+
+    def kernels(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(index (B, H, W) long into the tables, planner (U, A, 9), filter (U, A, 9)): the mixed kernels of the
+        batch's U distinct classifier patches, in ``TransitionModel.kernels``'s interface."""
+        cols, inverse = self.patches(image.to(self.planner_logits.dtype))
+        weights = self.assignment_weights(cols)
+        return inverse, self.mix(weights, self.planner_table()), self.mix(weights, self.filter_table())
+
+
+def build_transition(cfg) -> nn.Module:
+    """The transition module of a ``ModelConfig``."""
+    if cfg.kind == "transnet_learned":
+        return LearnedTransitionModel(cfg.num_actions, cfg.num_classes, cfg.max_feature, cfg.classifier_kernel,
+                                      cfg.classifier_hidden, cfg.class_assignment)
+    return TransitionModel(cfg.num_actions, cfg.num_classes, cfg.max_feature)
 
 
 def selected_kernels(table: torch.Tensor, classes: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

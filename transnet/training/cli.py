@@ -22,7 +22,8 @@ _FIELDS = {
     "batch_size": "batch_size", "bptt_steps": "bptt_steps", "curriculum": "curriculum",
     "train_fraction": "train_fraction",
     "lr": "lr", "patience_first": "patience_first", "patience_rest": "patience_rest",
-    "max_decays": "max_decays",
+    "max_decays": "max_decays", "learned_classes": "learned_classes", "classifier_kernel": "classifier_kernel",
+    "classifier_hidden": "classifier_hidden", "class_assignment": "class_assignment",
 }
 
 
@@ -39,7 +40,7 @@ def _curriculum(text: str) -> list[int]:
 def register(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("run")
     g.add_argument("--data", help="training dataset .npz (python -m transnet generate --split train)")
-    g.add_argument("--model", choices=["qmdpnet", "transnet"])
+    g.add_argument("--model", choices=["qmdpnet", "transnet", "transnet_learned"])
     g.add_argument("--out-dir", required=True, help="run directory (created; rerun to resume)")
     g.add_argument("--seed", type=int)
     g.add_argument("--config", metavar="CONFIG_JSON",
@@ -55,6 +56,12 @@ def register(parser: argparse.ArgumentParser) -> None:
                    help="TransNet class features M (default: 2 for images with value 2, else 1)")
     m.add_argument("--image-encoding", choices=["raw", "onehot"],
                    help="image input of f_R / f_Z: one raw channel (default) or one-hot channels (SPEC Q13)")
+    lc = parser.add_argument_group("learned state classifier (--model transnet_learned; docs/models.md)")
+    lc.add_argument("--learned-classes", type=int, help="number of learned classes |C| (default 16)")
+    lc.add_argument("--classifier-kernel", type=int, help="k_c, the classifier convolution's width (default 3)")
+    lc.add_argument("--classifier-hidden", type=int, help="h_c, its hidden units (default 32)")
+    lc.add_argument("--class-assignment", choices=["soft", "straight_through", "gumbel"],
+                    help="how p(c|s) mixes the class kernels (default soft)")
     t = parser.add_argument_group("schedule (defaults: QMDP-Net's)")
     t.add_argument("--batch-size", type=int, help="BPTT streams (default 100)")
     t.add_argument("--bptt-steps", type=int, help="steps per block (default 4)")

@@ -16,13 +16,16 @@ from pathlib import Path
 from transnet.configs import dataclass_from_dict
 from transnet.errors import TransnetError
 
-MODEL_KINDS = ("qmdpnet", "transnet")
+MODEL_KINDS = ("qmdpnet", "transnet", "transnet_learned")
+# transnet_learned's classifier settings (None: ModelConfig's default). Left out of ``to_dict`` while None, so the
+# saved config.json of every other run (and its resume identity) is what it was before they existed.
+LEARNED_FIELDS = ("learned_classes", "classifier_kernel", "classifier_hidden", "class_assignment")
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     data: str  # dataset .npz (path as given; its sha256 identifies it)
-    model: str  # "qmdpnet" | "transnet"
+    model: str  # "qmdpnet" | "transnet" | "transnet_learned"
     seed: int
     max_epochs: int = 2000  # SPEC Q5 (QN's default is 1000)
     snapshot_every: int = 50  # current weights after every N completed epochs (SPEC Q12)
@@ -32,6 +35,10 @@ class TrainConfig:
     k_iterations: int | None = None  # None: 3*max(H, W), decided by the model
     max_feature: int | None = None  # None: 2 for V2 images (value 2 = open gate), else 1
     image_encoding: str = "raw"  # SPEC Q13: "raw" (one channel, LCI) | "onehot"
+    learned_classes: int | None = None  # transnet_learned: |C| (default 16)
+    classifier_kernel: int | None = None  # transnet_learned: k_c (default 3)
+    classifier_hidden: int | None = None  # transnet_learned: h_c (default 32)
+    class_assignment: str | None = None  # transnet_learned: soft (default) | straight_through | gumbel
     # BPTT feed [QN datafeed.py]
     batch_size: int = 100  # number of streams
     bptt_steps: int = 4
@@ -78,7 +85,19 @@ class TrainConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["curriculum"] = list(self.curriculum)
+        for name in LEARNED_FIELDS:
+            if d[name] is None:
+                del d[name]
         return d
+
+    def learned_options(self) -> dict:
+        """The transnet_learned settings given (ModelConfig keyword arguments)."""
+        if self.model != "transnet_learned":
+            given = [name for name in LEARNED_FIELDS if getattr(self, name) is not None]
+            if given:
+                raise TransnetError(f"training config: {', '.join(given)} only apply to model transnet_learned")
+            return {}
+        return {name: getattr(self, name) for name in LEARNED_FIELDS if getattr(self, name) is not None}
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<config>") -> "TrainConfig":

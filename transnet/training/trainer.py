@@ -82,7 +82,8 @@ def resolve_model_config(cfg: TrainConfig, data: TrajectoryData) -> dict:
         raise TransnetError(f"{data.path}: max_feature 2 (an 81-class TransNet / 3-channel images) needs V2 images "
                             f"with values 0/1/2, but this {domain} dataset has binary images")
     return ModelConfig(kind=cfg.model, hidden=cfg.hidden, max_feature=max_feature, exact_belief=cfg.exact_belief,
-                       k_iterations=cfg.k_iterations, image_encoding=cfg.image_encoding).to_dict()
+                       k_iterations=cfg.k_iterations, image_encoding=cfg.image_encoding,
+                       **cfg.learned_options()).to_dict()
 
 
 def resolve_device(name: str) -> torch.device:

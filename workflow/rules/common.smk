@@ -30,7 +30,8 @@ def repo_path(*parts):
     return os.path.relpath(REPO.joinpath(*parts))
 
 
-MODELS = ["qmdpnet", "transnet"]
+MODELS = ["qmdpnet", "transnet"]  # the paper's two networks
+ALL_MODELS = MODELS + ["transnet_learned"]  # and the extension's (a learned state classifier; extension.smk)
 DOMAINS = ["grid10_d", "grid10_s", "maze9_s", "dynmaze_v1", "dynmaze_v2"]
 VARIANTS = ["d", "s"]
 SEEDS = config["seeds"]
@@ -72,7 +73,7 @@ def _check_config():
     """Cross-key checks the JSON schema cannot express; one line naming the key."""
     train = config["train"]
     for domain in DOMAINS:
-        for model in MODELS:
+        for model in ALL_MODELS:
             epoch = snapshot_epoch(domain, model)
             if epoch % train["snapshot_every"] or epoch > train["max_epochs"]:
                 raise WorkflowError(
@@ -83,9 +84,20 @@ def _check_config():
         raise WorkflowError(f"config eval.seed = {config['eval']['seed']} is also a training seed; evaluation sets need another seed")
 
 
+def _by_model(table, model):
+    """A per-model config value; transnet_learned falls back to transnet's."""
+    return table[model] if model in table or model != "transnet_learned" else table["transnet"]
+
+
 def snapshot_epoch(domain, model):
     by_domain = config["train"]["snapshot_epoch_by_domain"].get(domain, {})
-    return by_domain.get(model, config["train"]["snapshot_epoch"][model])
+    if model in by_domain or (model == "transnet_learned" and "transnet" in by_domain):
+        return _by_model(by_domain, model)
+    return _by_model(config["train"]["snapshot_epoch"], model)
+
+
+def curriculum_of(model):
+    return _by_model(config["train"]["curriculum"], model)
 
 
 _check_config()
@@ -122,7 +134,7 @@ _export_chunk_controls()
 
 wildcard_constraints:
     domain="|".join(DOMAINS),
-    model="|".join(MODELS),
+    model="|".join(ALL_MODELS),
     ntraj=r"\d+",
     seed=r"\d+",
     ckpt=r"best|epoch_\d{4}",
@@ -300,12 +312,32 @@ def scenario_sets():
 def input_targets():
     """What `snakemake inputs` builds: every dataset and scenario set (and, through them, map) of this config.
     They are not committed (docs/workflow.md, "Chunked runs"): a fresh clone regenerates them, same bytes."""
-    datasets = {
-        f"{RESULTS}/data/{train_data_domain(d)}/train_n{n}_s{s}.npz" for d, n, s in train_runs()
-    }
-    return sorted(datasets) + [f"{RESULTS}/scenarios/{scen}.npz" for scen in scenario_sets()]
+    runs = train_runs() + extension_runs()
+    datasets = {f"{RESULTS}/data/{train_data_domain(d)}/train_n{n}_s{s}.npz" for d, n, s in runs}
+    scens = sorted(set(scenario_sets()) | set(extension_domains()))
+    return sorted(datasets) + [f"{RESULTS}/scenarios/{scen}.npz" for scen in scens]
+
+
+PAPER_TABLES = [t for t in TABLES if t != "extension"]
 
 
 def all_targets():
-    """What `snakemake all` builds: the three tables and the comparison (figures.smk may add FIGURE_TARGETS)."""
-    return list(TABLE_OUTPUTS.values()) + list(globals().get("FIGURE_TARGETS", []))
+    """What `snakemake all` builds: the three tables and the comparison when the config has any of the paper's
+    tables, the extension's table and figure when it has "extension" (extension.smk), and FIGURE_TARGETS."""
+    out = list(TABLE_OUTPUTS.values()) if PAPER_TABLES else []
+    return out + list(globals().get("EXTENSION_TARGETS", [])) + list(globals().get("FIGURE_TARGETS", []))
+
+
+# ---------------------------------------------------------------------------------------------------
+# The extension (beyond the paper; extension.smk): every (domain, envs) of config extension, each model
+
+def extension_domains():
+    return list(config["extension"]["domains"]) if "extension" in TABLES else []
+
+
+def extension_runs():
+    """(domain, ntraj, seed) of every extension training run (each for every model of extension.models)."""
+    if "extension" not in TABLES:
+        return []
+    ext = config["extension"]
+    return sorted({(d, ntraj_of(e), s) for d in ext["domains"] for e in ext["envs"] for s in SEEDS})

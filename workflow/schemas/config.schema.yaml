@@ -11,14 +11,16 @@ $defs:
   domain:
     enum: [grid10_d, grid10_s, maze9_s, dynmaze_v1, dynmaze_v2]
   model:
-    enum: [qmdpnet, transnet]
+    enum: [qmdpnet, transnet, transnet_learned]
   epochs_by_model:
+    description: Per model; transnet_learned (the extension) takes transnet's value when it has none.
     type: object
     additionalProperties: false
     required: [qmdpnet, transnet]
     properties:
       qmdpnet: {type: integer, minimum: 1}
       transnet: {type: integer, minimum: 1}
+      transnet_learned: {type: integer, minimum: 1}
 
   curriculum:
     description: Trajectory-length limits of the training stages, e.g. [4, 100] (QN README's two-stage recipe) or [100] (one stage, nothing truncated).
@@ -33,6 +35,7 @@ $defs:
     properties:
       qmdpnet: {$ref: "#/$defs/curriculum"}
       transnet: {$ref: "#/$defs/curriculum"}
+      transnet_learned: {$ref: "#/$defs/curriculum"}
 
 properties:
   run:
@@ -60,11 +63,49 @@ properties:
     minimum: 1
     default: 5
   tables:
-    description: Which of the paper's tables this run regenerates (the rendered files always hold all three; missing cells read "--").
+    description: >
+      Which of the paper's tables this run regenerates (the rendered files always hold all three; missing cells
+      read "--"), and "extension" for the beyond-the-paper table of the extension section (its own files under
+      tables/extension*). An empty list of paper tables renders none of them.
     type: array
-    items: {enum: [table1, table2, table3]}
+    items: {enum: [table1, table2, table3, extension]}
     uniqueItems: true
     default: [table1, table2, table3]
+
+  extension:
+    description: >
+      Beyond the paper (tables contains "extension"): TransNet with a learned state classifier (transnet_learned,
+      the paper's section 3.1 proposal) against QMDP-Net and TransNet, trained on every (domain, envs) pair and
+      evaluated on the same scenario sets as Table 1, rendered with Table 1's columns (tables/extension.tex), plus
+      the learned class maps and the contingency table of learned class vs the hand-coded c(s) (docs/models.md).
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      domains:
+        type: array
+        items: {enum: [grid10_d, grid10_s, maze9_s]}
+        uniqueItems: true
+        minItems: 1
+        default: [grid10_s, maze9_s]
+      envs:
+        description: Training-set sizes in environments (x per_env trajectories), each trained for every domain and model.
+        type: array
+        items: {type: integer, minimum: 2}
+        uniqueItems: true
+        minItems: 1
+        default: [200, 1000]
+      models:
+        type: array
+        items: {$ref: "#/$defs/model"}
+        uniqueItems: true
+        minItems: 1
+        default: [qmdpnet, transnet, transnet_learned]
+      figure_maps:
+        description: Maps of each domain's evaluation set drawn in the class-map figure.
+        type: integer
+        minimum: 1
+        default: 4
 
   table1:
     type: object
@@ -193,7 +234,7 @@ properties:
         additionalProperties: {$ref: "#/$defs/epochs_by_model"}
         default: {dynmaze_v2: {qmdpnet: 250, transnet: 50}}
       curriculum:
-        description: "Training stages per model (SPEC Q4; the recipe decision and its evidence: docs/training.md). [100] = one stage; [4, 100] = QN README's curriculum, epochs counted cumulatively."
+        description: "Training stages per model (SPEC Q4; the recipe decision and its evidence: docs/training.md). [100] = one stage; [4, 100] = QN README's curriculum, epochs counted cumulatively. transnet_learned takes transnet's when it has none."
         $ref: "#/$defs/curriculum_by_model"
         default: {qmdpnet: [100], transnet: [100]}
       batch_size:
