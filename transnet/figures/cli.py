@@ -1,4 +1,4 @@
-"""``python -m transnet figures <kind> ...``: kernels, curves, dynmaze, maps (see docs/figures.md).
+"""``python -m transnet figures <kind> ...``: kernels, curves, dynmaze, maps, learned-classes (docs/figures.md).
 
 Every kind writes a PNG at a fixed size (``--out`` ending in .png or .pdf; ``--pdf`` adds the other format,
 for LaTeX). Outputs are written atomically.
@@ -104,6 +104,22 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--pdf", action="store_true", help="also write the PDF (or PNG) sibling")
     p.set_defaults(_kind_run=_run_maps)
 
+    p = kinds.add_parser("learned-classes", help="transnet_learned: learned class maps vs c(s), contingency table",
+                         description="Beyond the paper: the classes a transnet_learned network assigns (argmax "
+                                     "p(c|s)) on a few maps of a scenario set next to the hand-coded c(s), and the "
+                                     "contingency table of the two over every free cell of the set's maps, with "
+                                     "the mutual information.")
+    p.add_argument("--checkpoint", required=True, help="transnet_learned training checkpoint (.pt)")
+    p.add_argument("--scenarios", required=True, help="scenario set whose maps are classified (.npz)")
+    p.add_argument("--out", required=True, help="figure file (.png or .pdf)")
+    p.add_argument("--maps", type=int, default=4, help="maps drawn (default 4)")
+    p.add_argument("--title", default="", help="figure title")
+    p.add_argument("--contingency", metavar="CSV", help="write the contingency table here")
+    p.add_argument("--contingency-md", metavar="MD", help="and as Markdown with the mutual information")
+    p.add_argument("--pdf", nargs="?", const=True, default=False, metavar="PATH",
+                   help="also write the PDF (or PNG) sibling of --out")
+    p.set_defaults(_kind_run=_run_learned_classes)
+
 
 def _run_kernels(args) -> None:
     from transnet.figures import kernels
@@ -156,6 +172,17 @@ def _run_maps(args) -> None:
         expert=args.expert or args.exact_expert, exact_expert=args.exact_expert, indices=args.scenario_index,
         count=args.count, k=args.k, device=args.device, title=args.title, pdf=args.pdf,
     ))
+
+
+def _run_learned_classes(args) -> None:
+    from transnet.figures import learned
+
+    if args.maps < 1:
+        raise TransnetError(f"--maps must be >= 1, got {args.maps}")
+    if isinstance(args.pdf, str) and Path(args.pdf) != Path(args.out).with_suffix(".pdf"):
+        raise TransnetError(f"--pdf {args.pdf}: the sibling of --out is {Path(args.out).with_suffix('.pdf')}")
+    _report(learned.run_learned_classes(args.checkpoint, args.scenarios, args.out, maps=args.maps, title=args.title,
+                                        pdf=bool(args.pdf), csv=args.contingency, md=args.contingency_md))
 
 
 def _report(paths: list[Path]) -> None:

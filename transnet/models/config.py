@@ -19,7 +19,7 @@ IMAGE_ENCODINGS = ("raw", "onehot")
 ASSIGNMENTS = ("soft", "straight_through", "gumbel")
 # fields only a transnet_learned network has: left out of other kinds' ``to_dict`` so that their saved
 # model_config (and with it the resume identity of existing runs) is what it was before this kind existed
-LEARNED_FIELDS = ("learned_classes", "classifier_kernel", "classifier_hidden", "class_assignment")
+LEARNED_FIELDS = ("learned_classes", "classifier_kernel", "classifier_hidden", "class_assignment", "infomax_weight")
 
 
 @dataclass(frozen=True)
@@ -34,11 +34,13 @@ class ModelConfig:
     image_encoding: str = "raw"  # SPEC Q13: image as one channel ("raw") or M+1 one-hot channels ("onehot")
     # transnet_learned only (see LEARNED_FIELDS): |C|, the classifier's k_c x k_c conv, its h_c hidden units, and
     # how p(c|s) mixes the kernels: "soft" (sum_c p(c|s) K[a, c]), "straight_through" (argmax one-hot forward,
-    # softmax gradient) or "gumbel" (straight-through Gumbel-softmax while training, argmax in eval)
+    # softmax gradient) or "gumbel" (straight-through Gumbel-softmax while training, argmax in eval); and the weight
+    # of the information-maximisation term that keeps the classes from collapsing into one (transition.py)
     learned_classes: int = 16
     classifier_kernel: int = 3
     classifier_hidden: int = 32
     class_assignment: str = "soft"
+    infomax_weight: float = 0.01
 
     def __post_init__(self) -> None:
         checks = [
@@ -57,6 +59,7 @@ class ModelConfig:
             (self.classifier_hidden >= 1, f"classifier_hidden must be >= 1, got {self.classifier_hidden}"),
             (self.class_assignment in ASSIGNMENTS,
              f"class_assignment must be one of {list(ASSIGNMENTS)}, got {self.class_assignment!r}"),
+            (self.infomax_weight >= 0, f"infomax_weight must be >= 0, got {self.infomax_weight}"),
         ]
         for ok, message in checks:
             if not ok:

@@ -162,6 +162,23 @@ class _StraightThrough(torch.autograd.Function):
         return grad, None
 
 
+class _AuxiliaryLoss(torch.autograd.Function):
+    """Identity on ``x`` whose backward also sends gradient 1 into the scalar ``aux``: ``aux`` is added to whatever
+    loss ``x`` feeds, without the trainer knowing (the logged training loss is the imitation loss alone)."""
+
+    @staticmethod
+    def forward(ctx, x, aux):
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad):
+        return grad, torch.ones((), dtype=grad.dtype, device=grad.device)
+
+
+def _entropy(p: torch.Tensor) -> torch.Tensor:
+    return -(p * torch.log(p.clamp_min(1e-12))).sum(-1)
+
+
 class LearnedTransitionModel(nn.Module):
     """TransNet with a learned state classifier (``transnet_learned``; the paper's §3.1 proposal, beyond it).
 
@@ -173,13 +190,21 @@ class LearnedTransitionModel(nn.Module):
     gradient ("straight_through"), or straight-through Gumbel-softmax samples while training and the argmax
     in eval ("gumbel"; one draw per distinct patch and step, from torch's global generator).
 
+    Collapse and the information-maximisation term. Trained on imitation alone, every assignment collapses to one
+    class everywhere (measured on Grid 10x10 S: all cells in one class by epoch 50, i.e. QMDP-Net with extra
+    weights): the class kernels start nearly equal, whichever fits the average cell best attracts every cell and
+    then alone gets trained. While training, ``infomax_weight`` * (mean_s H(p(.|s)) - H(mean_s p(.|s))) over the
+    batch's cells is added to the loss (regularised information maximisation, Krause et al. 2010): confident
+    per-cell assignments that use the classes evenly, i.e. maximal mutual information between cell and class. It
+    reaches the classifier only (through ``_AuxiliaryLoss`` on the planner table; ``last_infomax`` holds its value).
+
     Parameters: k_c^2 h_c + h_c (conv) + h_c |C| + |C| (per-cell layer) + 2 * 9 A |C| (planner and filter
     kernels). Names: ``transition.planner_logits``, ``transition.filter_logits``,
     ``transition.classifier.conv0/conv1`` (PyTorch conv layouts).
     """
 
     def __init__(self, num_actions: int, num_classes: int, max_feature: int, kernel: int = 3, hidden: int = 32,
-                 assignment: str = "soft"):
+                 assignment: str = "soft", infomax_weight: float = 0.0):
         super().__init__()
         if kernel < 1 or kernel % 2 == 0:
             raise TransnetError(f"learned classifier: kernel must be odd and >= 1, got {kernel}")
@@ -188,6 +213,8 @@ class LearnedTransitionModel(nn.Module):
         self.max_feature = max_feature
         self.kernel_size = kernel
         self.assignment = assignment
+        self.infomax_weight = float(infomax_weight)
+        self.last_infomax: torch.Tensor | None = None
         self.planner_logits = nn.Parameter(torch.empty(9, num_actions * num_classes))
         self.filter_logits = nn.Parameter(torch.empty(9, num_actions * num_classes))
         self.classifier = nn.Module()
@@ -237,9 +264,18 @@ class LearnedTransitionModel(nn.Module):
         """(U, k_c^2) -> (U, |C|) p(c|s), summing to 1 over c."""
         return torch.softmax(self.patch_logits(cols), dim=1)
 
+    def infomax(self, probs: torch.Tensor, inverse: torch.Tensor) -> torch.Tensor:
+        """mean_s H(p(.|s)) - H(mean_s p(.|s)) over the cells (nats): probs (U, |C|) per distinct patch, inverse
+        (B, H, W) the patch of each cell. Minimal (-log |C|) for confident assignments using every class equally."""
+        counts = torch.bincount(inverse.reshape(-1), minlength=probs.shape[0]).to(probs.dtype)
+        share = counts / counts.sum()
+        return share @ _entropy(probs) - _entropy(share @ probs)
+
     def assignment_weights(self, cols: torch.Tensor) -> torch.Tensor:
         """(U, k_c^2) -> (U, |C|): the weights that mix the kernels (see the class docstring)."""
-        soft = self.patch_probabilities(cols)
+        return self._assign(self.patch_probabilities(cols), cols)
+
+    def _assign(self, soft: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
         if self.assignment == "soft":
             return soft
         if self.assignment == "gumbel" and self.training:
@@ -282,15 +318,21 @@ class LearnedTransitionModel(nn.Module):
         """(index (B, H, W) long into the tables, planner (U, A, 9), filter (U, A, 9)): the mixed kernels of the
         batch's U distinct classifier patches, in ``TransitionModel.kernels``'s interface."""
         cols, inverse = self.patches(image.to(self.planner_logits.dtype))
-        weights = self.assignment_weights(cols)
-        return inverse, self.mix(weights, self.planner_table()), self.mix(weights, self.filter_table())
+        probs = self.patch_probabilities(cols)
+        weights = self._assign(probs, cols)
+        planner = self.mix(weights, self.planner_table())
+        self.last_infomax = None
+        if self.training and self.infomax_weight > 0 and torch.is_grad_enabled():
+            self.last_infomax = self.infomax(probs, inverse)
+            planner = _AuxiliaryLoss.apply(planner, self.infomax_weight * self.last_infomax)
+        return inverse, planner, self.mix(weights, self.filter_table())
 
 
 def build_transition(cfg) -> nn.Module:
     """The transition module of a ``ModelConfig``."""
     if cfg.kind == "transnet_learned":
         return LearnedTransitionModel(cfg.num_actions, cfg.num_classes, cfg.max_feature, cfg.classifier_kernel,
-                                      cfg.classifier_hidden, cfg.class_assignment)
+                                      cfg.classifier_hidden, cfg.class_assignment, cfg.infomax_weight)
     return TransitionModel(cfg.num_actions, cfg.num_classes, cfg.max_feature)
 
 

@@ -44,7 +44,7 @@ from scipy import stats
 
 from transnet.errors import TransnetError
 from transnet.io import atomic_write_text
-from transnet.tables.layout import AGENTS, LAYOUTS, TABLES, size_row_trajectories
+from transnet.tables.layout import AGENTS, ALL_TABLES, LAYOUTS, TABLE1_LIKE, size_row_trajectories
 
 TIDY_COLUMNS = ["table", "domain", "agent", "column", "value", "ci_low", "ci_high", "n", "status"]
 STATUSES = ("done", "pending")
@@ -68,15 +68,15 @@ class Entry:
 
     def __post_init__(self) -> None:
         problems = []
-        if self.table not in TABLES:
-            problems.append(f"table must be one of {list(TABLES)}, got {self.table!r}")
+        if self.table not in ALL_TABLES:
+            problems.append(f"table must be one of {list(ALL_TABLES)}, got {self.table!r}")
         if self.agent not in AGENTS:
             problems.append(f"agent must be one of {list(AGENTS)}, got {self.agent!r}")
         if self.group not in GROUPS:
             problems.append(f"group must be one of {list(GROUPS)}, got {self.group!r}")
-        if self.group == "snapshot" and (self.table != "table1" or self.agent == "expert"):
+        if self.group == "snapshot" and (self.table not in TABLE1_LIKE or self.agent == "expert"):
             problems.append("group 'snapshot' exists only for Table 1 networks")
-        if self.table != "table1" and self.agent == "expert":
+        if self.table not in TABLE1_LIKE and self.agent == "expert":
             problems.append(f"{self.table} has no Expert row")
         if not self.domain:
             problems.append("domain is empty")
@@ -147,20 +147,22 @@ def total_epochs(log_path: str | Path) -> float:
 
 
 def _prefix(entry: Entry) -> str:
-    return {("table1", "converged"): "conv_", ("table1", "snapshot"): "snap_"}.get((entry.table, entry.group), "")
+    if entry.table not in TABLE1_LIKE:
+        return ""
+    return {"converged": "conv_", "snapshot": "snap_"}[entry.group]
 
 
 def entry_columns(entry: Entry) -> list[str]:
     """The columns an entry fills, in the order ``entry_values`` returns them (no file is read)."""
     columns = [f"{_prefix(entry)}{m}" for m in ("sr", "tl", "cr")]
-    if entry.table == "table1" and entry.agent != "expert":
+    if entry.table in TABLE1_LIKE and entry.agent != "expert":
         columns = (["snap_time", "snap_epochs"] if entry.group == "snapshot" else ["conv_epochs"]) + columns
     return columns
 
 
 def entry_files(entry: Entry, epochs: str = "total") -> list[str]:
     """The files an entry reads: its summary, and the training log for Table 1's epochs run."""
-    needs_log = entry.table == "table1" and entry.agent != "expert" and entry.group == "converged" and epochs == "total"
+    needs_log = entry.table in TABLE1_LIKE and entry.agent != "expert" and entry.group == "converged" and epochs == "total"
     return [entry.summary] + ([entry.log] if needs_log and entry.log else [])
 
 
@@ -169,7 +171,7 @@ def entry_values(entry: Entry, epochs: str = "total") -> list[tuple[str, float, 
     s = read_summary(entry.summary)
     prefix = _prefix(entry)
     values = [(f"{prefix}{m}", s[m], s[f"{m}_ci_low"], s[f"{m}_ci_high"]) for m in ("sr", "tl", "cr")]
-    if entry.table == "table1" and entry.agent != "expert":
+    if entry.table in TABLE1_LIKE and entry.agent != "expert":
         if entry.group == "snapshot":
             values = [("snap_time", s["train_seconds"], math.nan, math.nan),
                       ("snap_epochs", s["epoch"], math.nan, math.nan)] + values
@@ -207,7 +209,7 @@ def _sort_key(table: str, domain: str, agent: str, column: str) -> tuple:
         n = size_row_trajectories(domain)
         row = (1, n if n is not None else 0, domain)
     cols = list(layout.columns)
-    return (TABLES.index(table), row, AGENTS.index(agent), cols.index(column) if column in cols else len(cols))
+    return (ALL_TABLES.index(table), row, AGENTS.index(agent), cols.index(column) if column in cols else len(cols))
 
 
 def aggregate(entries: list[Entry], epochs: str = "total", allow_pending: bool = False) -> pd.DataFrame:
@@ -255,11 +257,11 @@ def read_tidy(path: str | Path) -> pd.DataFrame:
         raise TransnetError(f"{path}: not a readable CSV ({exc})") from None
     if list(df.columns) != TIDY_COLUMNS:
         raise TransnetError(f"{path}: columns {list(df.columns)}; expected {TIDY_COLUMNS}")
-    bad_tables = sorted(set(df["table"]) - set(TABLES))
+    bad_tables = sorted(set(df["table"]) - set(ALL_TABLES))
     bad_agents = sorted(set(df["agent"]) - set(AGENTS))
     if bad_tables or bad_agents:
         raise TransnetError(f"{path}: unknown tables {bad_tables} / agents {bad_agents}; "
-                            f"expected {list(TABLES)} / {list(AGENTS)}")
+                            f"expected {list(ALL_TABLES)} / {list(AGENTS)}")
     for c in ("value", "ci_low", "ci_high", "n"):
         if not pd.api.types.is_numeric_dtype(df[c]):
             raise TransnetError(f"{path}: column {c!r} must hold numbers")

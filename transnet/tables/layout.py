@@ -10,9 +10,13 @@ in the reproduced ``results.csv``:
   where the map also names the grid's source (``table3_row_source``): ``intel_lab_authors_d`` is the
   authors' cell map, ``intel_lab_d`` our ingestion of the LIDAR rendering; both are the paper's
   ``intel_lab_d`` row.
-* ``agent``: ``expert`` | ``qmdpnet`` | ``transnet``.
+* ``agent``: ``expert`` | ``qmdpnet`` | ``transnet`` (| ``transnet_learned``, the extension's).
 * ``column``: Table 1: ``conv_{epochs,sr,tl,cr}`` and ``snap_{time,epochs,sr,tl,cr}``;
   Tables 2 and 3: ``sr``, ``tl``, ``cr``.
+
+Beyond the paper, ``extension`` (``EXTRA_TABLES``): TransNet with a learned state classifier against the two
+networks, Table 1's columns, rows ``{domain}_n{trajectories}`` (``grid10_s_n1000`` ...). It has no reference
+values, so ``TABLES`` (the paper's, compared with it) leaves it out; ``ALL_TABLES`` has it.
 """
 
 from __future__ import annotations
@@ -21,7 +25,10 @@ import re
 from dataclasses import dataclass
 
 TABLES = ("table1", "table2", "table3")
-AGENTS = ("expert", "qmdpnet", "transnet")
+EXTRA_TABLES = ("extension",)
+ALL_TABLES = TABLES + EXTRA_TABLES
+TABLE1_LIKE = ("table1", "extension")  # tables with Table 1's columns (converged and snapshot groups, Expert row)
+AGENTS = ("expert", "qmdpnet", "transnet", "transnet_learned")
 
 TABLE1_COLUMNS = ("conv_epochs", "conv_sr", "conv_tl", "conv_cr",
                   "snap_time", "snap_epochs", "snap_sr", "snap_tl", "snap_cr")
@@ -37,7 +44,7 @@ class TableLayout:
     columns: tuple[str, ...]
 
     def columns_for(self, agent: str) -> tuple[str, ...]:
-        if self.name == "table1" and agent == "expert":
+        if self.name in TABLE1_LIKE and agent == "expert":
             return EXPERT_COLUMNS
         return self.columns
 
@@ -65,11 +72,22 @@ LAYOUTS: dict[str, TableLayout] = {
         agents=(("qmdpnet", "QMDP-Net"), ("transnet", "TransNet")),
         columns=METRIC_COLUMNS,
     ),
+    "extension": TableLayout(
+        "extension",
+        rows=(("grid10_s_n1000", "Grid 10x10 S, 1,000 traj."), ("grid10_s_n5000", "Grid 10x10 S, 5,000 traj."),
+              ("maze9_s_n1000", "Maze 9x9 S, 1,000 traj."), ("maze9_s_n5000", "Maze 9x9 S, 5,000 traj.")),
+        agents=(("expert", "Expert"), ("qmdpnet", "QMDP-Net"), ("transnet", "TransNet"),
+                ("transnet_learned", "TransNet-L")),
+        columns=TABLE1_COLUMNS,
+    ),
 }
 
 # Table 3 row labels for maps the paper does not have fall back to "<map> D|S".
 _MAP_ROW = re.compile(r"^(?P<map>[a-z0-9_-]+)_(?P<variant>[ds])$")
 _SIZE_ROW = re.compile(r"^(?P<domain>[a-z0-9_]+)_n(?P<ntraj>\d+)$")
+
+
+EXTENSION_DOMAINS = {"grid10_d": "Grid 10x10 D", "grid10_s": "Grid 10x10 S", "maze9_s": "Maze 9x9 S"}
 
 
 def size_row_trajectories(domain_key: str) -> int | None:
@@ -119,6 +137,10 @@ def row_label(table: str, domain_key: str) -> str:
     known = dict(LAYOUTS[table].rows)
     if domain_key in known:
         return known[domain_key]
+    if table == "extension":
+        m = _SIZE_ROW.match(domain_key)
+        if m:
+            return f"{EXTENSION_DOMAINS.get(m['domain'], m['domain'])}, {int(m['ntraj']):,} traj."
     if table == "table2":
         n = size_row_trajectories(domain_key)
         return str(n) if n is not None else domain_key

@@ -24,12 +24,12 @@ import pandas as pd
 
 from transnet.errors import TransnetError
 from transnet.tables.compare import display_rows, is_pending, pending_count, summary_counts
-from transnet.tables.layout import (LAYOUTS, MAP_SOURCES, TABLES, is_integer_column, paper_row_label, row_label,
-                                    size_row_trajectories, table3_row_source)
+from transnet.tables.layout import (ALL_TABLES, EXTENSION_DOMAINS, LAYOUTS, MAP_SOURCES, is_integer_column,
+                                    paper_row_label, row_label, size_row_trajectories, table3_row_source)
 
 DEFAULT_TEMPLATES = Path(__file__).resolve().parents[2] / "workflow" / "templates"
 TABLE_TEMPLATES = {"table1": "table1_main.tex.j2", "table2": "table2_set_size.tex.j2",
-                   "table3": "table3_realistic.tex.j2"}
+                   "table3": "table3_realistic.tex.j2", "extension": "extension.tex.j2"}
 TABLE_FILES = {t: name.removesuffix(".j2") for t, name in TABLE_TEMPLATES.items()}
 COMPARISON_TEMPLATE = "comparison.tex.j2"
 MISSING = "--"
@@ -65,6 +65,13 @@ def _table_rows(tidy: pd.DataFrame, table: str) -> list[str]:
     present = list(dict.fromkeys(tidy.loc[tidy["table"] == table, "domain"]))
     if table == "table2" and present:
         return sorted(present, key=lambda d: (size_row_trajectories(d) or 0, d))
+    if table == "extension" and present:  # the configured rows: by domain, then size
+        order = list(EXTENSION_DOMAINS)
+
+        def key(d):
+            base = d.rsplit("_n", 1)[0]
+            return (order.index(base) if base in order else len(order), base, size_row_trajectories(d) or 0)
+        return sorted(present, key=key)
     if table == "table3":
         of_paper = {p: sorted((d for d in present if table3_row_source(d)[0] == p),
                               key=lambda d: (MAP_SOURCES.index(table3_row_source(d)[1]), d)) for p in paper}
@@ -126,8 +133,8 @@ def _render(env: jinja2.Environment, name: str, **context) -> str:
 
 
 def render_table(tidy: pd.DataFrame, table: str, templates: str | Path = DEFAULT_TEMPLATES, run: str = "") -> str:
-    if table not in TABLES:
-        raise TransnetError(f"unknown table {table!r}; expected one of {list(TABLES)}")
+    if table not in ALL_TABLES:
+        raise TransnetError(f"unknown table {table!r}; expected one of {list(ALL_TABLES)}")
     return _render(_environment(templates), TABLE_TEMPLATES[table], run=latex_escape(run),
                    **table_context(tidy, table))
 

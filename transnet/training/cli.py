@@ -24,6 +24,7 @@ _FIELDS = {
     "lr": "lr", "patience_first": "patience_first", "patience_rest": "patience_rest",
     "max_decays": "max_decays", "learned_classes": "learned_classes", "classifier_kernel": "classifier_kernel",
     "classifier_hidden": "classifier_hidden", "class_assignment": "class_assignment",
+    "infomax_weight": "infomax_weight",
 }
 
 
@@ -62,6 +63,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     lc.add_argument("--classifier-hidden", type=int, help="h_c, its hidden units (default 32)")
     lc.add_argument("--class-assignment", choices=["soft", "straight_through", "gumbel"],
                     help="how p(c|s) mixes the class kernels (default soft)")
+    lc.add_argument("--infomax-weight", type=float,
+                    help="weight of the information-maximisation term against class collapse (default 0.01; 0: off)")
     t = parser.add_argument_group("schedule (defaults: QMDP-Net's)")
     t.add_argument("--batch-size", type=int, help="BPTT streams (default 100)")
     t.add_argument("--bptt-steps", type=int, help="steps per block (default 4)")

@@ -19,7 +19,7 @@ from transnet.errors import TransnetError
 MODEL_KINDS = ("qmdpnet", "transnet", "transnet_learned")
 # transnet_learned's classifier settings (None: ModelConfig's default). Left out of ``to_dict`` while None, so the
 # saved config.json of every other run (and its resume identity) is what it was before they existed.
-LEARNED_FIELDS = ("learned_classes", "classifier_kernel", "classifier_hidden", "class_assignment")
+LEARNED_FIELDS = ("learned_classes", "classifier_kernel", "classifier_hidden", "class_assignment", "infomax_weight")
 
 
 @dataclass(frozen=True)
@@ -39,6 +39,7 @@ class TrainConfig:
     classifier_kernel: int | None = None  # transnet_learned: k_c (default 3)
     classifier_hidden: int | None = None  # transnet_learned: h_c (default 32)
     class_assignment: str | None = None  # transnet_learned: soft (default) | straight_through | gumbel
+    infomax_weight: float | None = None  # transnet_learned: weight of the anti-collapse term (default 0.01)
     # BPTT feed [QN datafeed.py]
     batch_size: int = 100  # number of streams
     bptt_steps: int = 4

@@ -96,9 +96,6 @@ def snapshot_epoch(domain, model):
     return _by_model(config["train"]["snapshot_epoch"], model)
 
 
-def curriculum_of(model):
-    return _by_model(config["train"]["curriculum"], model)
-
 
 _check_config()
 
@@ -331,13 +328,48 @@ def all_targets():
 # ---------------------------------------------------------------------------------------------------
 # The extension (beyond the paper; extension.smk): every (domain, envs) of config extension, each model
 
+if "extension" in TABLES and "extension" not in config:
+    raise WorkflowError("config tables lists extension but the config has no extension section "
+                        "(see workflow/configs/extension.yaml)")
+EXT = config.get("extension", {})
+
 def extension_domains():
-    return list(config["extension"]["domains"]) if "extension" in TABLES else []
+    return list(EXT["domains"]) if "extension" in TABLES else []
 
 
 def extension_runs():
     """(domain, ntraj, seed) of every extension training run (each for every model of extension.models)."""
     if "extension" not in TABLES:
         return []
-    ext = config["extension"]
-    return sorted({(d, ntraj_of(e), s) for d in ext["domains"] for e in ext["envs"] for s in SEEDS})
+    return sorted({(d, ntraj_of(e), s) for d in EXT["domains"] for e in EXT["envs"] for s in SEEDS})
+
+
+EXT_FIGURES = f"{RESULTS}/figures/extension"
+
+
+def extension_row(domain, ntraj):
+    return f"{domain}_n{ntraj}"
+
+
+def extension_entries():
+    """(entry string, files it reads) of the extension table: an Expert row per domain, every model converged
+    (best.pt + its log) and at its snapshot epoch."""
+    out = []
+    for domain, ntraj, seed in extension_runs():
+        row = extension_row(domain, ntraj)
+        if seed == SEEDS[0]:
+            out.append((_entry("extension", row, "expert", "converged", 0, expert_eval(domain)), [expert_eval(domain)]))
+        for model in EXT["models"]:
+            log = f"{model_dir(domain, model, ntraj, seed)}/log.csv"
+            best = network_eval(domain, domain, model, ntraj, seed, "best")
+            snap = network_eval(domain, domain, model, ntraj, seed, ckpt_name(snapshot_epoch(domain, model)))
+            out.append((_entry("extension", row, model, "converged", seed, best, log), [best, log]))
+            out.append((_entry("extension", row, model, "snapshot", seed, snap), [snap]))
+    return out
+
+
+def learned_args(wc):
+    """train flags of extension.learned (the classifier of transnet_learned)."""
+    names = {"learned_classes": "--learned-classes", "classifier_kernel": "--classifier-kernel",
+             "classifier_hidden": "--classifier-hidden", "class_assignment": "--class-assignment"}
+    return " ".join(f"{flag} {EXT['learned'][key]}" for key, flag in names.items() if key in EXT["learned"])

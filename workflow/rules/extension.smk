@@ -3,32 +3,9 @@
 #   tables/extension_results.csv, tables/extension.tex               Table 1's columns, one row group per (domain, size)
 #   figures/extension/{domain}/n{ntraj}/s{seed}/classes.png|pdf       learned class map next to c(s), a few maps
 #   figures/extension/{domain}/n{ntraj}/s{seed}/contingency.csv|md    learned class vs c(s), mutual information
-# Training and evaluation are train_policy / evaluate_policy / evaluate_expert; the scenario sets are Table 1's.
-
-EXT = config["extension"]
-EXT_FIGURES = f"{RESULTS}/figures/extension"
-
-
-def extension_row(domain, ntraj):
-    return f"{domain}_n{ntraj}"
-
-
-def extension_entries():
-    """(entry string, files it reads) of the extension table: an Expert row per domain, every model converged
-    (best.pt + its log) and at its snapshot epoch."""
-    out = []
-    for domain, ntraj, seed in extension_runs():
-        row = extension_row(domain, ntraj)
-        if seed == SEEDS[0]:
-            out.append((_entry("extension", row, "expert", "converged", 0, expert_eval(domain)), [expert_eval(domain)]))
-        for model in EXT["models"]:
-            log = f"{model_dir(domain, model, ntraj, seed)}/log.csv"
-            best = network_eval(domain, domain, model, ntraj, seed, "best")
-            snap = network_eval(domain, domain, model, ntraj, seed, ckpt_name(snapshot_epoch(domain, model)))
-            out.append((_entry("extension", row, model, "converged", seed, best, log), [best, log]))
-            out.append((_entry("extension", row, model, "snapshot", seed, snap), [snap]))
-    return out
-
+# QMDP-Net and TransNet train with train_policy, transnet_learned with train_learned_policy (its classifier settings,
+# extension.learned, are its parameters, so changing them retrains it alone); evaluation is evaluate_policy /
+# evaluate_expert on Table 1's scenario sets.
 
 EXTENSION_TABLE = f"{RESULTS}/tables/extension.tex"
 EXTENSION_TARGETS = []
@@ -38,6 +15,45 @@ if "extension" in TABLES:
         for domain, ntraj, seed in extension_runs()
         for name in ("classes.png", "classes.pdf", "contingency.csv", "contingency.md")
     ] if "transnet_learned" in EXT["models"] else [EXTENSION_TABLE]
+
+
+ruleorder: train_learned_policy > train_policy
+
+
+rule train_learned_policy:
+    input:
+        data=lambda wc: f"{RESULTS}/data/{train_data_domain(wc.domain)}/train_n{wc.ntraj}_s{wc.seed}.npz",
+    output:
+        best=f"{RESULTS}/models/{{domain}}/transnet_learned/n{{ntraj}}/s{{seed}}/best.pt",
+        log=f"{RESULTS}/models/{{domain}}/transnet_learned/n{{ntraj}}/s{{seed}}/log.csv",
+        snapshots=directory(f"{RESULTS}/models/{{domain}}/transnet_learned/n{{ntraj}}/s{{seed}}/snapshots"),
+    params:
+        out_dir=lambda wc, output: os.path.dirname(output.best),
+        max_epochs=config["train"]["max_epochs"],
+        snapshot_every=config["train"]["snapshot_every"],
+        batch_size=config["train"]["batch_size"],
+        device=config["device"],
+        exact_belief=flag(config["train"]["exact_belief"], "--exact-belief"),
+        curriculum=",".join(str(x) for x in _by_model(config["train"]["curriculum"], "transnet_learned")),
+        learned=learned_args,
+    log:
+        f"{LOGS}/train/{{domain}}/transnet_learned/n{{ntraj}}/s{{seed}}.log",
+    benchmark:
+        f"{BENCH}/train/{{domain}}/transnet_learned/n{{ntraj}}/s{{seed}}.tsv"
+    threads: 1
+    resources:
+        mem_mb=config["mem_mb"]["train_policy"],
+        runtime=config["runtime_min"]["train_policy"],
+        gpu=gpu_count(),
+    conda:
+        "../envs/transnet.yaml"
+    shell:
+        "python -m transnet train --data {input.data} --model transnet_learned --out-dir {params.out_dir}"
+        " --seed {wildcards.seed} --threads {threads} --device {params.device}"
+        " --max-epochs {params.max_epochs} --snapshot-every {params.snapshot_every} --batch-size {params.batch_size}"
+        " --curriculum {params.curriculum} {params.learned}"
+        " {params.exact_belief}"
+        " > {log} 2>&1"
 
 
 localrules:
@@ -124,7 +140,7 @@ rule plot_learned_classes:
         csv=f"{EXT_FIGURES}/{{domain}}/n{{ntraj}}/s{{seed}}/contingency.csv",
         md=f"{EXT_FIGURES}/{{domain}}/n{{ntraj}}/s{{seed}}/contingency.md",
     params:
-        maps=EXT["figure_maps"],
+        maps=EXT.get("figure_maps", 4),
         title=lambda wc: f"{DOMAIN_TITLES.get(wc.domain, wc.domain)}, {int(wc.ntraj):,} trajectories, seed {wc.seed}",
     log:
         f"{LOGS}/figures/extension/{{domain}}/n{{ntraj}}/s{{seed}}.log",

@@ -1,4 +1,4 @@
-# Imitation training of QMDP-Net and TransNet (SPEC §5), and of the extension's transnet_learned. One run per (domain, model, size, seed);
+# Imitation training of QMDP-Net and TransNet (SPEC §5). One run per (domain, model, size, seed);
 # Dynamic Maze V1 trains on the Maze 9x9 S dataset (SPEC §3).
 
 
@@ -16,7 +16,7 @@ rule train_policy:
         batch_size=config["train"]["batch_size"],
         device=config["device"],
         exact_belief=flag(config["train"]["exact_belief"], "--exact-belief"),
-        curriculum=lambda wc: ",".join(str(x) for x in curriculum_of(wc.model)),
+        curriculum=lambda wc: ",".join(str(x) for x in config["train"]["curriculum"][wc.model]),
     log:
         f"{LOGS}/train/{{domain}}/{{model}}/n{{ntraj}}/s{{seed}}.log",
     benchmark:

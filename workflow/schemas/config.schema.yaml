@@ -78,9 +78,9 @@ properties:
       the paper's section 3.1 proposal) against QMDP-Net and TransNet, trained on every (domain, envs) pair and
       evaluated on the same scenario sets as Table 1, rendered with Table 1's columns (tables/extension.tex), plus
       the learned class maps and the contingency table of learned class vs the hand-coded c(s) (docs/models.md).
+      No default: only configs that run it (workflow/configs/extension.yaml) have the section.
     type: object
     additionalProperties: false
-    default: {}
     properties:
       domains:
         type: array
@@ -101,6 +101,16 @@ properties:
         uniqueItems: true
         minItems: 1
         default: [qmdpnet, transnet, transnet_learned]
+      learned:
+        description: "The classifier of transnet_learned (train flags; absent keys take the model's defaults: learned_classes 16, classifier_kernel 3, classifier_hidden 32, class_assignment soft)."
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          learned_classes: {type: integer, minimum: 1}
+          classifier_kernel: {type: integer, minimum: 1}
+          classifier_hidden: {type: integer, minimum: 1}
+          class_assignment: {enum: [soft, straight_through, gumbel]}
       figure_maps:
         description: Maps of each domain's evaluation set drawn in the class-map figure.
         type: integer
