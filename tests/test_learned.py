@@ -326,3 +326,34 @@ def test_learned_classes_reject_other_kinds(tmp_path):
     _scenario_file(tmp_path / "scen.npz", random_maps(2, 5, 5, seed=1).numpy().astype("uint8"))
     with pytest.raises(TransnetError, match="need transnet_learned"):
         learned.class_maps(tmp_path / "tn.pt", tmp_path / "scen.npz")
+
+
+# --- the extension table ----------------------------------------------------------------------------------
+
+def test_extension_table_has_table1s_columns_and_pending_cells(tmp_path):
+    from test_tables import summary, train_log
+
+    from transnet.tables.aggregate import aggregate, parse_entry, read_tidy, write_tidy
+    from transnet.tables.render import render_table
+
+    entries = [f"table=extension,domain=grid10_s_n1000,agent=expert,group=converged,seed=0,"
+               f"summary={summary(tmp_path / 'e.csv', 96.0, 14.5, 6.9)}"]
+    for i, agent in enumerate(("qmdpnet", "transnet", "transnet_learned")):
+        best = summary(tmp_path / f"{agent}_best.csv", 30.0 + 10 * i, 20.0, 15.0, epoch=150)
+        snap = summary(tmp_path / f"{agent}_snap.csv", 20.0 + i, 22.0, 17.0, epoch=50, seconds=123.4)
+        log = train_log(tmp_path / f"{agent}_log.csv", 200)
+        entries += [f"table=extension,domain=grid10_s_n1000,agent={agent},group=converged,seed=0,summary={best},log={log}",
+                    f"table=extension,domain=grid10_s_n1000,agent={agent},group=snapshot,seed=0,summary={snap}",
+                    f"table=extension,domain=maze9_s_n1000,agent={agent},group=converged,seed=0,"
+                    f"summary={tmp_path / 'missing.csv'},log={log}"]
+    tidy = aggregate([parse_entry(e) for e in entries], allow_pending=True)
+    write_tidy(tidy, tmp_path / "tidy.csv")
+    tidy = read_tidy(tmp_path / "tidy.csv")
+    learned = tidy[(tidy.agent == "transnet_learned") & (tidy.domain == "grid10_s_n1000")].set_index("column").value
+    assert learned["conv_sr"] == 50.0 and learned["conv_epochs"] == 200 and learned["snap_time"] == pytest.approx(123.4)
+    assert set(tidy[tidy.domain == "maze9_s_n1000"].status) == {"pending"}
+    tex = render_table(tidy, "extension", run="extension")
+    assert "TransNet-L & 200 & 50.0 & 20.0 & 15.0 & 123 & 50 & 22.0 & 22.0 & 17.0" in tex
+    assert "Grid 10x10 S, 1,000 traj." in tex and "Maze 9x9 S, 1,000 traj." in tex and "pending" in tex
+    assert tex.index("Grid 10x10 S, 1,000") < tex.index("Maze 9x9 S, 1,000")
+    assert "5,000" not in tex  # only the configured rows

@@ -13,8 +13,8 @@ runs"). After a chunk ``save`` copies what a later chunk needs from ``results/RU
   is at most ``--max-bytes`` (else the evaluation reruns after a restore, with the same result).
 
 Datasets, scenario sets and maps are not stored: they regenerate with the same bytes. ``save`` also copies
-the tables rendered from the finished jobs (``results/RUN/pending/``, rule ``pending_tables``) into
-``paper_tables/RUN/``. ``state/manifest.csv`` lists every stored file with its size and sha256.
+the tables rendered from the finished jobs (``results/RUN/pending/``, rule ``pending_tables``; the extension's
+``pending_extension`` also leaves its finished figures in ``pending/figures/``) into ``paper_tables/RUN/``. ``state/manifest.csv`` lists every stored file with its size and sha256.
 
 ``save`` merges: jobs that are not in ``results/RUN`` stay stored, and a stored job is never replaced by
 a local one that is less far (finished beats unfinished, more epochs beat fewer). ``restore`` checks every
@@ -42,7 +42,8 @@ from transnet.io import atomic_path, atomic_write_text
 MIB = 1 << 20
 MANIFEST = "manifest.csv"
 TABLE_FILES = ("table1_main.tex", "table2_set_size.tex", "table3_realistic.tex", "comparison.md", "comparison.csv",
-               "results.csv")
+               "results.csv", "extension.tex", "extension_results.csv")
+PENDING_DIRS = ("figures",)  # copied as a tree when pending/ has them (the extension's figures)
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -255,6 +256,13 @@ def save(results: Path, store: Path, epochs: set[int], max_bytes: int = MIB) -> 
     tables = [n for n in TABLE_FILES if (results / "pending" / n).is_file()]
     for n in tables:
         _copy(results / "pending" / n, store / n)
+    for d in PENDING_DIRS:
+        for src in sorted(p for p in (results / "pending" / d).rglob("*") if p.is_file()):
+            if src.stat().st_size > max_bytes:
+                notes.append(f"{src}: over --max-bytes {max_bytes}; not copied")
+                continue
+            _copy(src, store / src.relative_to(results / "pending"))
+            tables.append(str(src.relative_to(results / "pending")))
     if not tables:
         notes.append(f"{results / 'pending'}: no tables rendered (snakemake pending_tables); tables not updated")
     train = [j for j in stored.values() if j.kind == "train"]

@@ -99,8 +99,9 @@ rule render_extension:
         " --templates {params.templates_dir} --run {params.run} > {log} 2>&1"
 
 
-# The extension table from the jobs finished so far, every other cell `pending` (as pending_tables; `store save`
-# commits it as paper_tables/{run}/).
+# The extension table from the jobs finished so far, every other cell `pending` (as pending_tables), and the
+# figures and contingency tables finished so far (PNG, CSV, Markdown) under pending/figures/; `store save --run
+# extension` commits both under paper_tables/extension/.
 rule pending_extension:
     input:
         template=repo_path("workflow", "templates", "extension.tex.j2"),
@@ -113,6 +114,8 @@ rule pending_extension:
         out_dir=lambda wc, output: os.path.dirname(output.tidy),
         templates_dir=lambda wc, input: os.path.dirname(input.template),
         run=lambda wc: RUN,
+        figures=" ".join(f for f in EXTENSION_TARGETS if f.startswith(EXT_FIGURES) and not f.endswith(".pdf")),
+        figures_root=f"{RESULTS}/figures",
     log:
         f"{LOGS}/tables/pending_extension.log",
     threads: 1
@@ -121,7 +124,10 @@ rule pending_extension:
     shell:
         "(python -m transnet aggregate --allow-pending --out {output.tidy} --epochs {params.epochs} {params.entries}"
         " && python -m transnet render-tables --tables extension --tidy {output.tidy} --out-dir {params.out_dir}"
-        " --templates {params.templates_dir} --run {params.run}) > {log} 2>&1"
+        " --templates {params.templates_dir} --run {params.run}"
+        " && rm -rf {params.out_dir}/figures"
+        " && for f in {params.figures}; do if [ -f $f ]; then mkdir -p {params.out_dir}/figures/$(dirname ${{f#{params.figures_root}/}})"
+        " && cp $f {params.out_dir}/figures/${{f#{params.figures_root}/}}; fi; done) > {log} 2>&1"
 
 
 rule plot_learned_classes:
