@@ -99,6 +99,20 @@ def test_distinct_patches_are_the_cells_patches_padded_with_obstacles():
     assert cols.shape[0] == image.numel() and torch.equal(inverse.view(-1), torch.arange(image.numel()))
 
 
+@pytest.mark.parametrize("max_feature, kernel", [(2, 3), (1, 5), (2, 5)])
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_distinct_patches_for_v2_images_and_wider_classifiers(monkeypatch, max_feature, kernel, backend):
+    monkeypatch.setenv("TRANSNET_KERNELS", backend)
+    module = LearnedTransitionModel(5, 16, max_feature, kernel=kernel).double()
+    g = torch.Generator().manual_seed(kernel + max_feature)
+    image = torch.randint(0, max_feature + 1, (3, 6, 7), generator=g).double()
+    cols, inverse = module.patches(image)
+    r = kernel // 2
+    padded = torch.nn.functional.pad(image.unsqueeze(1), (r, r, r, r), value=1.0)
+    every = torch.nn.functional.unfold(padded, kernel).transpose(1, 2).reshape(-1, kernel * kernel)
+    assert torch.equal(cols[inverse.view(-1)], every) and cols.shape[0] == torch.unique(every, dim=0).shape[0]
+
+
 def test_class_probabilities_sum_to_one_per_cell_and_mixed_kernels_to_one_per_tap_set():
     net = learned64(seed=2)
     image = random_maps(4, 7, 6, seed=2)

@@ -241,9 +241,18 @@ class LearnedTransitionModel(nn.Module):
             raise TransnetError(f"learned classes: expected an image batch (B, H, W), got shape {tuple(image.shape)}")
         batch, height, width = image.shape
         k, r = self.kernel_size, self.kernel_size // 2
+        m1 = self.max_feature + 1
+        if k == 3 and image.numel() and bool(torch.all((image >= 0) & (image <= self.max_feature)
+                                                       & (image == image.round()))):
+            # the 3x3 distinct-patch search of f_R / f_Z (a hash table on CPU), which pads with 0: search the image
+            # with its values shifted so that 1 becomes 0, v -> (v - 1) mod (M+1), and shift the patches back
+            from transnet.models.patches import distinct_patches
+
+            shifted, inverse = distinct_patches(torch.remainder(image - 1, m1).unsqueeze(1))
+            return torch.remainder(shifted + 1, m1), inverse.view(batch, height, width)
         padded = nn.functional.pad(image.unsqueeze(1), (r, r, r, r), value=1.0)
         cols = nn.functional.unfold(padded, k).transpose(1, 2).reshape(batch * height * width, k * k)
-        base = self.max_feature + 1
+        base = m1
         if cols.numel() == 0 or k * k * math.log2(base) >= 62 or not bool(
                 torch.all((cols >= 0) & (cols <= self.max_feature) & (cols == cols.round()))):
             return cols, torch.arange(cols.shape[0], device=image.device).view(batch, height, width)
