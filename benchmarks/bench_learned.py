@@ -65,7 +65,7 @@ def parameter_report(height: int = 10, width: int = 10) -> None:
           f"{k_c ** 2 * h_c + h_c * c + 9 * a * c:,} weights without biases for one set)")
 
 
-def time_steps(steps: int, threads: int) -> dict[str, float]:
+def time_steps(steps: int, threads: int) -> dict[str, tuple[float, float]]:
     torch.set_num_threads(threads)
     device = torch.device("cpu")
     batch = make_batch(device)
@@ -74,7 +74,7 @@ def time_steps(steps: int, threads: int) -> dict[str, float]:
         for timer in timers.values():
             for i in range(CHUNK + 1):
                 timer.step(record=turn >= 0 and i > 0 and len(timer.times) < steps)
-    return {m: statistics.median(t.times) for m, t in timers.items()}
+    return {m: (statistics.median(t.times), statistics.median(t.cpu)) for m, t in timers.items()}
 
 
 def epoch_seconds(data: Path, model: str, out: Path, epochs: int, threads: int) -> list[float]:
@@ -99,9 +99,10 @@ def main() -> None:
     parameter_report()
     if args.steps:
         med = time_steps(args.steps, args.threads)
-        print(f"training step (batch 100, BPTT 4, K 30, 10x10), median of {args.steps}: TransNet "
-              f"{med['transnet']:.2f} ms, transnet_learned {med['transnet_learned']:.2f} ms, ratio "
-              f"{med['transnet_learned'] / med['transnet']:.2f}")
+        (tw, tc), (lw, lc) = med["transnet"], med["transnet_learned"]
+        print(f"training step (batch 100, BPTT 4, K 30, 10x10), median of {args.steps}: TransNet {tw:.2f} ms "
+              f"(process CPU {tc:.2f}), transnet_learned {lw:.2f} ms (CPU {lc:.2f}); ratio {lw / tw:.2f} wall, "
+              f"{lc / tc:.2f} CPU")
     if not args.data.is_file():
         print(f"{args.data}: not found; epochs not timed (make it with the extension config's generate_dataset)")
         return

@@ -371,3 +371,26 @@ def test_extension_table_has_table1s_columns_and_pending_cells(tmp_path):
     assert "Grid 10x10 S, 1,000 traj." in tex and "Maze 9x9 S, 1,000 traj." in tex and "pending" in tex
     assert tex.index("Grid 10x10 S, 1,000") < tex.index("Maze 9x9 S, 1,000")
     assert "5,000" not in tex  # only the configured rows
+
+
+# --- the extension config and its DAG -----------------------------------------------------------------------
+
+def test_extension_config_is_valid_and_its_dag_trains_all_three_models(tmp_path_factory):
+    import test_workflow as wf
+
+    raw = wf.load_yaml(wf.CONFIGS / "extension.yaml")
+    filled = wf.validate_with_defaults(raw)
+    assert raw["run"] == "extension" and filled["tables"] == ["extension"] and filled["extension"]["envs"] == [200, 1000]
+    assert filled["eval"]["envs"] * filled["eval"]["per_env"] == 500 and filled["train"]["max_epochs"] == 200
+    workdir = wf.workdir.__wrapped__(tmp_path_factory)
+    res = wf.snakemake(workdir, "-n", "-p", "--configfile", "workflow/configs/extension.yaml")
+    assert wf.job_counts(res.stdout) == {
+        "generate_dataset": 4, "generate_scenarios": 2, "train_policy": 8, "train_learned_policy": 4,
+        "evaluate_expert": 2, "evaluate_policy": 24, "aggregate_extension": 1, "render_extension": 1, "all": 1}
+    out = res.stdout
+    assert "--model transnet_learned --out-dir results/extension/models/maze9_s/transnet_learned/n5000/s0" in out
+    assert "eval/grid10_s/grid10_s/transnet_learned/n1000/s0/epoch_0050/summary.csv" in out
+    assert "eval/grid10_s/grid10_s/qmdpnet/n5000/s0/epoch_0100/summary.csv" in out
+    assert "--domain maze9_s --envs 100 --per-env 5 --split eval --seed 1000" in out
+    assert "figures learned-classes" in out and "table=extension,domain=maze9_s_n5000,agent=transnet_learned" in out
+    assert "results/extension/tables/table1_main.tex" not in out  # no paper table in this config
