@@ -10,9 +10,13 @@ From the repository root it runs
         --directory DIR/slurm --config radish_dir=RADISH
     snakemake -j2 --configfile workflow/configs/smoke.yaml --directory DIR/local --config radish_dir=RADISH
 
-(the second unless --local names a finished local smoke run) and checks that
+(the second unless --local names a finished local smoke run; --check DIR checks a finished SLURM run in
+DIR/slurm with its log DIR/slurm.log instead of running one) and checks that
 
-* ``results.csv`` and the three ``.tex`` tables of the two runs are byte-identical;
+* ``results.csv`` and the three ``.tex`` tables of the two runs are byte-identical but for the wall-clock
+  seconds (Table 1's "Time (s)" column, the ``snap_time`` rows: the training time of the snapshot, which no
+  two runs share, two local runs neither; masked as in tests/test_chunked_smoke.py), and every evaluation's
+  ``episodes.csv`` (every step of every scenario) is byte-identical;
 * every job of the DAG that has a command went through sbatch: the jobs ``sacct`` lists with working
   directory DIR/slurm, counted per rule (the plugin's ``--comment rule_<rule>...``), equal the DAG's job
   counts (Snakemake's "Job stats", less the target rule ``all``, which runs nothing), all COMPLETED.
@@ -110,14 +114,43 @@ def resources_by_rule(jobs: list[dict]) -> dict[str, set[tuple[str, ...]]]:
     return dict(sorted(out.items()))
 
 
+def mask_wall_clock(name: str, text: str) -> str:
+    """TEXT of table NAME without the wall-clock seconds (as tests/test_chunked_smoke.py): Table 1's Time (s)
+    column, the snap_time rows of results.csv."""
+    if name == "table1_main.tex":
+        lines = []
+        for line in text.splitlines():
+            cells = line.split("&")
+            if len(cells) == 11:
+                cells[6] = " T "
+            lines.append("&".join(cells))
+        return "\n".join(lines)
+    return "\n".join(line for line in text.splitlines() if "snap_time" not in line)
+
+
 def differing_tables(a: Path, b: Path) -> list[str]:
-    """The tables (TABLES) that are missing or not byte-identical between the results/smoke/tables of A and B."""
+    """The tables (TABLES) missing or different (but for the wall-clock seconds) between the results/smoke/tables of
+    A and B."""
     bad = []
     for name in TABLES:
         fa, fb = a / "results" / "smoke" / "tables" / name, b / "results" / "smoke" / "tables" / name
-        if not (fa.is_file() and fb.is_file() and fa.read_bytes() == fb.read_bytes()):
+        if not (fa.is_file() and fb.is_file()
+                and mask_wall_clock(name, fa.read_text()) == mask_wall_clock(name, fb.read_text())):
             bad.append(name)
     return bad
+
+
+def wall_clock_cells(a: Path, b: Path) -> int:
+    """How many lines of results.csv differ between A and B (all of them snap_time rows when the tables agree)."""
+    la, lb = (p.joinpath("results", "smoke", "tables", "results.csv").read_text().splitlines() for p in (a, b))
+    return sum(x != y for x, y in zip(la, lb)) + abs(len(la) - len(lb))
+
+
+def differing_episodes(a: Path, b: Path) -> tuple[int, list[str]]:
+    """(number of eval/**/episodes.csv under A, those missing or not byte-identical under B)."""
+    ea = sorted(p.relative_to(a) for p in (a / "results" / "smoke" / "eval").glob("**/episodes.csv"))
+    bad = [str(r) for r in ea if not ((b / r).is_file() and (a / r).read_bytes() == (b / r).read_bytes())]
+    return len(ea), bad
 
 
 def check_scheduler_saw_every_job(log_text: str, jobs: list[dict]) -> list[str]:
@@ -140,20 +173,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--work", type=Path, default=None, help="working folder (default: a new one under /tmp)")
     parser.add_argument("--local", type=Path, default=None, help="a finished local smoke run to compare with (else one is run)")
     parser.add_argument("--radish", type=Path, default=ROOT.parent / "shared" / "radish", help="the Radish map images")
+    parser.add_argument("--check", type=Path, default=None, metavar="DIR",
+                        help="check the finished SLURM run DIR/slurm (log DIR/slurm.log) instead of running one")
     args = parser.parse_args(argv)
     reason = no_cluster_reason()
     if reason:
         print(f"try_smoke: no cluster to try: {reason}")
         return 2
-    work = (args.work or Path(subprocess.check_output(["mktemp", "-d", "/tmp/transnet-slurm-smoke.XXXX"], text=True).strip())).resolve()
-    work.mkdir(parents=True, exist_ok=True)
+    if args.check:
+        work = args.check.resolve()
+    else:
+        work = (args.work or Path(subprocess.check_output(["mktemp", "-d", "/tmp/transnet-slurm-smoke.XXXX"], text=True).strip())).resolve()
+        work.mkdir(parents=True, exist_ok=True)
     radish = args.radish.resolve()
-    print(f"try_smoke: working folder {work}; smoke DAG through SLURM (log {work}/slurm.log) ...", flush=True)
-    rc, wall_slurm = snakemake(slurm_smoke_args(work / "slurm", radish), work / "slurm.log")
-    print(f"try_smoke: SLURM run: exit {rc}, {wall_slurm:.0f} s wall", flush=True)
-    if rc != 0:
-        print(f"try_smoke: FAILED: the SLURM run exited with {rc} (see {work}/slurm.log)")
-        return 1
+    if not args.check:
+        print(f"try_smoke: working folder {work}; smoke DAG through SLURM (log {work}/slurm.log) ...", flush=True)
+        rc, wall_slurm = snakemake(slurm_smoke_args(work / "slurm", radish), work / "slurm.log")
+        print(f"try_smoke: SLURM run: exit {rc}, {wall_slurm:.0f} s wall", flush=True)
+        if rc != 0:
+            print(f"try_smoke: FAILED: the SLURM run exited with {rc} (see {work}/slurm.log)")
+            return 1
     local = args.local.resolve() if args.local else work / "local"
     if args.local is None:
         print(f"try_smoke: the same DAG locally, snakemake -j2 (log {work}/local.log) ...", flush=True)
@@ -172,13 +211,17 @@ def main(argv: list[str] | None = None) -> int:
     problems = check_scheduler_saw_every_job((work / "slurm.log").read_text(), jobs)
     bad = differing_tables(work / "slurm", local)
     if bad:
-        problems.append(f"not byte-identical to the local run ({local}): {bad}")
+        problems.append(f"not byte-identical (wall-clock seconds masked) to the local run ({local}): {bad}")
+    n_episodes, bad_episodes = differing_episodes(work / "slurm", local)
+    if bad_episodes or not n_episodes:
+        problems.append(f"episodes.csv not byte-identical to the local run's: {bad_episodes or 'none found'}")
     for p in problems:
         print(f"try_smoke: FAILED: {p}")
     if problems:
         return 1
     print(f"try_smoke: OK: {len(jobs)} jobs through sbatch (every job of the DAG but the target 'all'), all COMPLETED; "
-          f"{', '.join(TABLES)} byte-identical to the local run")
+          f"{', '.join(TABLES)} byte-identical to the local run but for the {wall_clock_cells(work / 'slurm', local)} "
+          f"wall-clock snap_time rows (Time (s)); {n_episodes} episodes.csv byte-identical")
     return 0
 
 
