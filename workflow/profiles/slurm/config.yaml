@@ -14,6 +14,11 @@ latency-wait: 60
 # its log and the run stops after the running jobs; rerunning the command continues (a training job from its
 # last completed epoch). Add --retries N for flaky nodes; a retry gets the same runtime, so a TIMEOUT recurs.
 retries: 0
+# Job states from squeue, not sacct: plugin 2.8.0 compares sacct's State exactly, and sacct says
+# "CANCELLED by <uid>" for a scancel'led job, so with sacct a scancel is never noticed and the run waits
+# for that job forever (seen on SLURM 22.05; docs/slurm_session_evidence.md). squeue says CANCELLED. The
+# plugin itself falls back to sacct where MinJobAge (how long slurmctld keeps finished jobs) is < 120 s.
+slurm-status-command: squeue
 rerun-incomplete: true
 printshellcmds: true
 show-failed-logs: true
