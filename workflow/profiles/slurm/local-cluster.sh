@@ -13,7 +13,10 @@
 #   slurm.conf ClusterName=transnet, one node with the CPUs and RealMemory that `slurmd -C` reports for
 #              this machine, one partition `cpu` (default), select/cons_tres with CR_Core_Memory (CPUs and
 #              --mem are consumed), no cgroups (proctrack/linuxproc, task/none: works inside containers too;
-#              --mem is then a scheduling quantity, not an enforced limit), time limits enforced (KillWait 10 s)
+#              --mem is then a scheduling quantity, not an enforced limit), time limits enforced (KillWait 10 s),
+#              finished jobs kept 600 s in slurmctld (MinJobAge: the profile reads job states with squeue),
+#              job comments stored (sacct shows the plugin's rule_<rule>_wildcards_...), jobs inherit the
+#              submitter's nice value (PropagatePrioProcess=1)
 #   daemons    slurmctld, slurmd; waits until `sinfo` shows the node idle
 # Idempotent: a step that is already done is skipped; a changed slurm.conf restarts slurmctld/slurmd.
 # Each failing step prints one line `local-cluster: FAILED: <step>: <why>` (details in /var/log/slurm/ or
