@@ -230,7 +230,7 @@ stop_all() {
 
 status() {
     for d in munged mariadbd slurmdbd slurmctld slurmd; do
-        if pid_alive "$STATE/$d.pid"; then say "$d: running (pid $(cat "$STATE/$d.pid"))"; else say "$d: not started by this script"; fi
+        if pid_alive "$STATE/$d.pid"; then say "$d: running (pid $(cat "$STATE/$d.pid"))"; else say "$d: not running (none started by this script)"; fi
     done
     sinfo 2>&1 | sed 's/^/local-cluster: /'
 }
