@@ -9,8 +9,8 @@ Two measurements, the two networks taking turns so that both meet the same phase
   TF1 RMSProp), ``--steps`` per network in chunks of 5;
 * real epochs through the training CLI on ``--data`` (default: the extension's Grid 10x10 S 1,000-trajectory
   set), ``--rounds`` runs per network of 1 + ``--epochs`` epochs from scratch (seed 0), the order alternating
-  per round; the first epoch (numba compilation or cache load) is not counted. Figures: medians of ``seconds``
-  in ``log.csv`` (training + validation of an epoch).
+  per round; the first epoch (numba compilation or cache load) is not counted. Figures: medians of the epochs'
+  differences of ``seconds`` in ``log.csv`` (cumulative training + validation time).
 
 Also prints the CPU model (``lscpu``) and the parameter counts against the paper's formula (§3.1:
 k_c^2 h_c + h_c |S| + k^2 |C| for a conv layer and a fully connected layer over all |S| states; ours has a
@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -77,13 +78,19 @@ def time_steps(steps: int, threads: int) -> dict[str, tuple[float, float]]:
     return {m: (statistics.median(t.times), statistics.median(t.cpu)) for m, t in timers.items()}
 
 
-def epoch_seconds(data: Path, model: str, out: Path, epochs: int, threads: int) -> list[float]:
+def epoch_seconds(data: Path, model: str, out: Path, epochs: int, threads: int) -> tuple[list[float], float]:
+    """Wall seconds of each counted epoch, and the process CPU seconds of the whole run."""
     cmd = [sys.executable, "-m", "transnet", "train", "--data", str(data), "--model", model, "--out-dir", str(out),
-           "--seed", "0", "--threads", str(threads), "--max-epochs", str(1 + epochs), "--no-progress"]
+           "--seed", "0", "--threads", str(threads), "--max-epochs", str(1 + epochs), "--snapshot-every", "100000",
+           "--no-progress", "--device", "cpu"]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     subprocess.run(cmd, cwd=ROOT, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     with open(out / "log.csv") as fh:
-        rows = list(csv.DictReader(fh))
-    return [float(r["seconds"]) for r in rows[1:]]
+        cumulative = [float(r["seconds"]) for r in csv.DictReader(fh)]  # seconds since the run started
+    per_epoch = [b - a for a, b in zip([0.0] + cumulative[:-1], cumulative)]
+    return per_epoch[1:], cpu
 
 
 def main() -> None:
@@ -107,14 +114,24 @@ def main() -> None:
         print(f"{args.data}: not found; epochs not timed (make it with the extension config's generate_dataset)")
         return
     seconds = {m: [] for m in MODELS}
+    cpu = {m: [] for m in MODELS}
+    base = {}
     with tempfile.TemporaryDirectory(prefix="bench_learned_") as tmp:
+        for m in MODELS:  # startup + the uncounted first epoch, to subtract from the runs' CPU time
+            base[m] = epoch_seconds(args.data, m, Path(tmp) / f"{m}_base", 0, args.threads)[1]
         for r in range(args.rounds):
             for m in (MODELS if r % 2 == 0 else MODELS[::-1]):
-                seconds[m] += epoch_seconds(args.data, m, Path(tmp) / f"{m}_{r}", args.epochs, args.threads)
+                wall, run_cpu = epoch_seconds(args.data, m, Path(tmp) / f"{m}_{r}", args.epochs, args.threads)
+                seconds[m] += wall
+                cpu[m].append((run_cpu - base[m]) / args.epochs)
     med = {m: statistics.median(s) for m, s in seconds.items()}
+    med_cpu = {m: statistics.median(c) for m, c in cpu.items()}
     per = ", ".join(f"{m} {med[m]:.2f} s [{min(seconds[m]):.2f}, {max(seconds[m]):.2f}]" for m in MODELS)
     print(f"seconds per epoch on {args.data.name} (median of {len(seconds['transnet'])} epochs): {per}; ratio "
           f"{med['transnet_learned'] / med['transnet']:.2f} (goal <= 1.3)")
+    print(f"process CPU seconds per epoch (run CPU minus a one-epoch run's, / {args.epochs}; median of {args.rounds} "
+          f"runs): transnet {med_cpu['transnet']:.2f}, transnet_learned {med_cpu['transnet_learned']:.2f}; ratio "
+          f"{med_cpu['transnet_learned'] / med_cpu['transnet']:.2f}")
 
 
 if __name__ == "__main__":
