@@ -59,7 +59,6 @@ rule train_learned_policy:
 localrules:
     aggregate_extension,
     render_extension,
-    pending_extension,
 
 
 rule aggregate_extension:
@@ -101,8 +100,11 @@ rule render_extension:
 
 # The extension table from the jobs finished so far, every other cell `pending` (as pending_tables), and the
 # figures and contingency tables finished so far (PNG, CSV, Markdown) under pending/figures/; `store save --run
-# extension` commits both under paper_tables/extension/.
-rule pending_extension:
+# extension` commits both under paper_tables/extension/. In a config without the paper's tables (extension.yaml)
+# the rule is named pending_tables, so that workflow/chunk.sh runs the extension in chunks as it runs the paper.
+rule:
+    name:
+        "pending_extension" if PAPER_TABLES else "pending_tables"  # what workflow/chunk.sh runs in its step 4
     input:
         template=repo_path("workflow", "templates", "extension.tex.j2"),
     output:

@@ -57,33 +57,36 @@ rule render_tables:
 # The tables from the jobs finished so far, every other cell `pending` (chunked runs, docs/workflow.md):
 # no file inputs, so it runs whatever is missing; `workflow/chunk.sh` forces it after every chunk and
 # `store save` commits its output as paper_tables/{run}/.
-rule pending_tables:
-    input:
-        reference=[repo_path("paper_tables", "reference", f"{t}.csv") for t in ("table1", "table2", "table3")],
-        templates=[
-            repo_path("workflow", "templates", name)
-            for name in ("table1_main.tex.j2", "table2_set_size.tex.j2", "table3_realistic.tex.j2", "comparison.tex.j2")
-        ],
-    output:
-        tidy=f"{RESULTS}/pending/results.csv",
-        **{k: f"{RESULTS}/pending/{os.path.basename(v)}" for k, v in TABLE_OUTPUTS.items()},
-    params:
-        entries=lambda wc: " ".join(f"--entry {e}" for e, _ in aggregate_entries()),
-        epochs=config["compare"]["epochs"],
-        out_dir=lambda wc, output: os.path.dirname(output.tidy),
-        reference_dir=lambda wc, input: os.path.dirname(input.reference[0]),
-        templates_dir=lambda wc, input: os.path.dirname(input.templates[0]),
-        run=lambda wc: RUN,
-        tol_sr=config["compare"]["tol_sr"],
-        tol_tl=config["compare"]["tol_tl"],
-        tol_cr=config["compare"]["tol_cr"],
-    log:
-        f"{LOGS}/tables/pending.log",
-    threads: 1
-    conda:
-        "../envs/transnet.yaml"
-    shell:
-        "(python -m transnet aggregate --allow-pending --out {output.tidy} --epochs {params.epochs} {params.entries}"
-        " && python -m transnet render-tables --tidy {output.tidy} --out-dir {params.out_dir}"
-        " --reference-dir {params.reference_dir} --templates {params.templates_dir} --run {params.run}"
-        " --tol-sr {params.tol_sr} --tol-tl {params.tol_tl} --tol-cr {params.tol_cr}) > {log} 2>&1"
+# (A config without the paper's tables, e.g. extension, gets its pending_tables from extension.smk.)
+if PAPER_TABLES:
+
+    rule pending_tables:
+        input:
+            reference=[repo_path("paper_tables", "reference", f"{t}.csv") for t in ("table1", "table2", "table3")],
+            templates=[
+                repo_path("workflow", "templates", name)
+                for name in ("table1_main.tex.j2", "table2_set_size.tex.j2", "table3_realistic.tex.j2", "comparison.tex.j2")
+            ],
+        output:
+            tidy=f"{RESULTS}/pending/results.csv",
+            **{k: f"{RESULTS}/pending/{os.path.basename(v)}" for k, v in TABLE_OUTPUTS.items()},
+        params:
+            entries=lambda wc: " ".join(f"--entry {e}" for e, _ in aggregate_entries()),
+            epochs=config["compare"]["epochs"],
+            out_dir=lambda wc, output: os.path.dirname(output.tidy),
+            reference_dir=lambda wc, input: os.path.dirname(input.reference[0]),
+            templates_dir=lambda wc, input: os.path.dirname(input.templates[0]),
+            run=lambda wc: RUN,
+            tol_sr=config["compare"]["tol_sr"],
+            tol_tl=config["compare"]["tol_tl"],
+            tol_cr=config["compare"]["tol_cr"],
+        log:
+            f"{LOGS}/tables/pending.log",
+        threads: 1
+        conda:
+            "../envs/transnet.yaml"
+        shell:
+            "(python -m transnet aggregate --allow-pending --out {output.tidy} --epochs {params.epochs} {params.entries}"
+            " && python -m transnet render-tables --tidy {output.tidy} --out-dir {params.out_dir}"
+            " --reference-dir {params.reference_dir} --templates {params.templates_dir} --run {params.run}"
+            " --tol-sr {params.tol_sr} --tol-tl {params.tol_tl} --tol-cr {params.tol_cr}) > {log} 2>&1"
