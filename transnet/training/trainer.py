@@ -38,7 +38,7 @@ from transnet.training import checkpoint as ckpt
 from transnet.training.config import (RuntimeConfig, TrainConfig, file_sha256, first_difference, identity,
                                       read_run_record, run_record)
 from transnet.training.data import TrajectoryData, load_dataset, split_by_env
-from transnet.training.optim import TF1RMSProp, clip_grad_global_norm_
+from transnet.training.optim import TF1RMSProp
 from transnet.training.schedule import PlateauSchedule
 from transnet.training.sessions import SessionLog
 from transnet.training.streams import (BlockBatches, TrainStreams, block_counts, effective_lengths,
@@ -82,7 +82,8 @@ def resolve_model_config(cfg: TrainConfig, data: TrajectoryData) -> dict:
         raise TransnetError(f"{data.path}: max_feature 2 (an 81-class TransNet / 3-channel images) needs V2 images "
                             f"with values 0/1/2, but this {domain} dataset has binary images")
     return ModelConfig(kind=cfg.model, hidden=cfg.hidden, max_feature=max_feature, exact_belief=cfg.exact_belief,
-                       k_iterations=cfg.k_iterations, image_encoding=cfg.image_encoding).to_dict()
+                       k_iterations=cfg.k_iterations, image_encoding=cfg.image_encoding,
+                       **cfg.learned_options()).to_dict()
 
 
 def resolve_device(name: str) -> torch.device:
@@ -321,8 +322,7 @@ class Trainer:
                     loss = s / (B * T)  # padded entries count in the denominator [QN]
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
-                    clip_grad_global_norm_(model.parameters(), cfg.clip_norm)
-                    opt.step()
+                    opt.clipped_step(cfg.clip_norm)  # clip_grad_global_norm_ + step, same bits, fewer ops
                     belief = belief.detach()  # carried across blocks without gradient
                     total += loss.detach()
                 train_loss = float(total) / n
