@@ -31,6 +31,7 @@ import pytest
 import torch
 
 from conftest import RADISH, ROOT
+from transnet.tables.render import mask_wall_clock
 
 pytestmark = [
     pytest.mark.slow,
@@ -191,19 +192,6 @@ def test_weights_logs_and_evaluations_equal_one_uninterrupted_run(chunked, smoke
         assert (chunks / episodes).read_bytes() == (one / episodes).read_bytes(), episodes
 
 
-def _mask_time(name: str, text: str) -> str:
-    """Drop what holds wall-clock seconds: Table 1's Time (s) column, the snap_time rows."""
-    if name == "table1_main.tex":
-        lines = []
-        for line in text.splitlines():
-            cells = line.split("&")
-            if len(cells) == 11:
-                cells[6] = " T "
-            lines.append("&".join(cells))
-        return "\n".join(lines)
-    return "\n".join(line for line in text.splitlines() if "snap_time" not in line)
-
-
 @pytest.mark.parametrize("name", ["table1_main.tex", "table2_set_size.tex", "table3_realistic.tex", "comparison.md",
                                   "comparison.csv", "results.csv"])
 def test_tables_equal_one_uninterrupted_run(chunked, smoke_run, name):
@@ -214,4 +202,4 @@ def test_tables_equal_one_uninterrupted_run(chunked, smoke_run, name):
     if name in ("table2_set_size.tex", "table3_realistic.tex"):
         assert committed.read_text() == one
     else:
-        assert _mask_time(name, committed.read_text()) == _mask_time(name, one)
+        assert mask_wall_clock(name, committed.read_text()) == mask_wall_clock(name, one)

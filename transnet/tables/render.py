@@ -146,3 +146,19 @@ def render_comparison_tex(cmp: pd.DataFrame, templates: str | Path = DEFAULT_TEM
     rows = [{k: latex_escape(v).replace("±", r"$\pm$") for k, v in d.items()} for d in display_rows(cmp)]
     return _render(_environment(templates), COMPARISON_TEMPLATE, run=latex_escape(run), rows=rows,
                    within=ok, flagged=flagged, pending=pending)
+
+
+def mask_wall_clock(name: str, text: str) -> str:
+    """TEXT of the rendered table file NAME without what holds wall-clock seconds, which no two runs share: Table 1's
+    Time (s) column (cell 6 of its 11-cell rows) in ``table1_main.tex``, the ``snap_time`` rows elsewhere
+    (``results.csv``, the comparison). For comparing two runs' tables byte for byte otherwise."""
+    if name == "table1_main.tex":
+        lines = []
+        for line in text.splitlines():
+            cells = line.split("&")
+            if len(cells) == 11:
+                cells[6] = " T "
+            lines.append("&".join(cells))
+        return "\n".join(lines)
+    return "\n".join(line for line in text.splitlines() if "snap_time" not in line)
+

@@ -38,6 +38,8 @@ import sys
 import time
 from pathlib import Path
 
+from transnet.tables.render import mask_wall_clock
+
 ROOT = Path(__file__).resolve().parents[3]
 SMOKE = ROOT / "workflow" / "configs" / "smoke.yaml"
 PROFILE = ROOT / "workflow" / "profiles" / "slurm"
@@ -112,20 +114,6 @@ def resources_by_rule(jobs: list[dict]) -> dict[str, set[tuple[str, ...]]]:
     for j in jobs:
         out[rule_of(j["Comment"])].add((j["Partition"], j["AllocCPUS"], j["ReqMem"], j["Timelimit"]))
     return dict(sorted(out.items()))
-
-
-def mask_wall_clock(name: str, text: str) -> str:
-    """TEXT of table NAME without the wall-clock seconds (as tests/test_chunked_smoke.py): Table 1's Time (s)
-    column, the snap_time rows of results.csv."""
-    if name == "table1_main.tex":
-        lines = []
-        for line in text.splitlines():
-            cells = line.split("&")
-            if len(cells) == 11:
-                cells[6] = " T "
-            lines.append("&".join(cells))
-        return "\n".join(lines)
-    return "\n".join(line for line in text.splitlines() if "snap_time" not in line)
 
 
 def differing_tables(a: Path, b: Path) -> list[str]:
