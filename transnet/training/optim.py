@@ -73,7 +73,7 @@ class TF1RMSProp(torch.optim.Optimizer):
         ms, mom, views = self._flat_state(params)
         g = torch.cat([p.grad.reshape(-1) for p in params])
         # per-tensor norms as clip_grad_global_norm_ computes them (same elements, same order), then the global one
-        norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(v) for v in g.split(self._sizes)]))
+        norm = global_norm(g.split(self._sizes))
         g.mul_(clip_norm / torch.clamp(norm, min=clip_norm))
         ms.mul_(rho).addcmul_(g, g, value=1.0 - rho)
         denom = torch.add(ms, eps).sqrt_()
@@ -111,6 +111,12 @@ class TF1RMSProp(torch.optim.Optimizer):
             group["lr"] = lr
 
 
+def global_norm(tensors) -> torch.Tensor:
+    """TF's global norm: the norm of the per-tensor norms (this order of sums, which ``clipped_step`` relies on to
+    give the same bits as ``clip_grad_global_norm_``)."""
+    return torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(t) for t in tensors]))
+
+
 def clip_grad_global_norm_(params: Iterable[torch.nn.Parameter], clip_norm: float) -> torch.Tensor:
     """TF's ``clip_by_global_norm``: scale every gradient by ``clip / max(norm, clip)``.
 
@@ -119,7 +125,7 @@ def clip_grad_global_norm_(params: Iterable[torch.nn.Parameter], clip_norm: floa
     grads = [p.grad for p in params if p.grad is not None]
     if not grads:
         return torch.tensor(0.0)
-    norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+    norm = global_norm(grads)
     scale = clip_norm / torch.clamp(norm, min=clip_norm)
     torch._foreach_mul_(grads, scale)
     return norm
