@@ -8,7 +8,7 @@ import torch
 
 from transnet.models import ModelConfig, build_model
 from transnet.models import backend as kernel_backend
-from transnet.models.belief_filter import filter_beliefs
+from transnet.models.belief_filter import filter_and_act, filter_beliefs
 from transnet.models.patches import distinct_patches, gather_columns, patch_columns
 from transnet.models.transition import class_map
 from transnet.models.value_iteration import value_iteration
@@ -132,6 +132,60 @@ def test_fused_filter_gradcheck(exact):
     assert torch.autograd.gradcheck(
         lambda t, b, z: filter_beliefs(t, classes, b, actions, z, exact=exact, backend="fused"),
         tuple(x.clone().requires_grad_() for x in (table, b0, z_obs)))
+
+
+def filter_and_act_reference(table, classes, b0, actions, z_cm, w_obs, q_cm, exact):
+    """``filter_and_act`` written with tensor ops: Z_t, the tensor-op filter, then sum_s Q(s, a) b_t(s)."""
+    batch, height, width = b0.shape
+    z_obs = torch.einsum("bto,opb->btp", w_obs, z_cm).reshape(batch, -1, height, width)
+    beliefs = filter_beliefs(table, classes, b0, actions, z_obs, exact=exact, backend="tensor")
+    return torch.einsum("btp,apb->bta", beliefs.reshape(batch, beliefs.shape[1], -1), q_cm), beliefs[:, -1]
+
+
+def filter_and_act_inputs(num_classes, seed, **kw):
+    table, classes, b0, actions, _ = filter_inputs(num_classes, seed, **kw)
+    g = torch.Generator().manual_seed(seed + 100)
+    batch, height, width = b0.shape
+    z_cm = torch.rand(17, height * width, batch, generator=g, dtype=b0.dtype)
+    w_obs = torch.softmax(torch.randn(batch, actions.shape[1], 17, generator=g, dtype=b0.dtype), -1)
+    q_cm = torch.randn(5, height * width, batch, generator=g, dtype=b0.dtype)
+    return table, classes, b0, actions, z_cm, w_obs, q_cm
+
+
+@pytest.mark.parametrize("exact", [False, True])
+@pytest.mark.parametrize("num_classes", [1, 16])
+def test_fused_filter_and_act_matches_tensor_ops(num_classes, exact):
+    # the training forward's fused filter + observation weighting + policy contraction, values and all gradients
+    table, classes, b0, actions, z_cm, w_obs, q_cm = filter_and_act_inputs(num_classes, seed=5 + num_classes + exact)
+    leaves = [t.clone().requires_grad_() for t in (table, b0, z_cm, w_obs, q_cm)]
+    args = lambda l: (l[0], classes, l[1], actions, l[2], l[3], l[4])  # noqa: E731
+    upstream = torch.randn(b0.shape[0], actions.shape[1], 5, generator=torch.Generator().manual_seed(1),
+                           dtype=torch.float64)
+    fused, last = filter_and_act(*args(leaves), exact=exact)
+    ref, ref_last = filter_and_act_reference(*args(leaves), exact=exact)
+    torch.testing.assert_close(fused, ref, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(last, ref_last.detach(), rtol=1e-10, atol=1e-12)
+    assert not last.requires_grad
+    for g_fused, g_ref in zip(torch.autograd.grad(fused, leaves, upstream), torch.autograd.grad(ref, leaves, upstream)):
+        torch.testing.assert_close(g_fused, g_ref, rtol=1e-10, atol=1e-12)
+
+
+def test_fused_filter_and_act_gradcheck():
+    table, classes, b0, actions, z_cm, w_obs, q_cm = filter_and_act_inputs(16, seed=2, batch=2, height=3, width=4,
+                                                                          steps=3)
+    assert torch.autograd.gradcheck(
+        lambda t, b, z, w, q: filter_and_act(t, classes, b, actions, z, w, q)[0],
+        tuple(x.clone().requires_grad_() for x in (table, b0, z_cm, w_obs, q_cm)))
+
+
+def test_fused_filter_and_act_is_bitwise_repeatable():
+    inputs = filter_and_act_inputs(16, seed=4, dtype=torch.float32, batch=7, height=6, width=5)
+    runs = []
+    for _ in range(2):
+        leaves = [t.clone().requires_grad_() if t.is_floating_point() else t for t in inputs]
+        out, last = filter_and_act(*leaves)
+        runs.append((out, last, *torch.autograd.grad(out.square().sum(), [t for t in leaves if t.requires_grad])))
+    assert all(torch.equal(a, b) for a, b in zip(*runs))
 
 
 def test_network_gives_the_same_logits_and_gradients_with_either_backend(monkeypatch):

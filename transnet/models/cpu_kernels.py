@@ -9,6 +9,8 @@ their autograd nodes, not by arithmetic: fused, a training step takes about half
 * ``vi_forward``/``vi_backward``/``cell_kernels``: ``value_iteration`` (its docstring has the maths and
   the summation-by-parts backward). Per iteration one pass over the cells instead of 6-10 ops.
 * ``filter_forward``/``filter_backward``: ``belief_filter.filter_beliefs`` over a BPTT block.
+* ``weigh_observations``/``policy_forward`` and their backwards: the observation weighting Z_t before the filter
+  and the policy's Q-belief sum after it (``belief_filter.filter_and_act``, the training forward).
 * ``distinct_patch_rows``: ``patches.distinct_patches`` with a hash table instead of a sort.
 * ``gather_columns``/``scatter_add_columns``: ``patches.gather_columns`` (f_R and f_Z of the distinct patches
   gathered back to every cell) and its backward.
@@ -601,3 +603,84 @@ def scatter_add_columns(grad, index, out):  # pragma: no cover - compiled
         g, o = grad[r], out[r]
         for x in range(index.shape[0]):
             o[index[x]] += g[x]
+
+
+# -- observation weighting and policy contraction (the rest of a training step's forward, cell-major) ------
+
+
+@njit(cache=True, nogil=True)
+def weigh_observations(w, z, out):  # pragma: no cover - compiled
+    """out (T, P, B) = Z_t(p) = sum_o w[t, o] * z[o, p]: w (T, O, B) = f_O(o_t), z (O, P, B) = f_Z."""
+    steps, num_obs, batch = w.shape
+    cells = z.shape[1]
+    for t in range(steps):
+        for p in range(cells):
+            o_row, w_row, z_row = out[t, p], w[t, 0], z[0, p]
+            for b in range(batch):
+                o_row[b] = w_row[b] * z_row[b]
+            for o in range(1, num_obs):
+                w_row, z_row = w[t, o], z[o, p]
+                for b in range(batch):
+                    o_row[b] += w_row[b] * z_row[b]
+
+
+@njit(cache=True, nogil=True)
+def weigh_observations_backward(grad_out, w, z, grad_w, grad_z):  # pragma: no cover - compiled
+    """Backward of ``weigh_observations``: grad_out (T, P, B) -> grad_w (T, O, B), grad_z (O, P, B) (written)."""
+    steps, num_obs, batch = w.shape
+    cells = z.shape[1]
+    grad_w[:] = 0
+    for o in range(num_obs):
+        for p in range(cells):
+            z_row, gz_row = z[o, p], grad_z[o, p]
+            g_row, w_row, gw_row = grad_out[0, p], w[0, o], grad_w[0, o]
+            for b in range(batch):
+                gz_row[b] = w_row[b] * g_row[b]
+                gw_row[b] += z_row[b] * g_row[b]
+            for t in range(1, steps):
+                g_row, w_row, gw_row = grad_out[t, p], w[t, o], grad_w[t, o]
+                for b in range(batch):
+                    gz_row[b] += w_row[b] * g_row[b]
+                    gw_row[b] += z_row[b] * g_row[b]
+
+
+@njit(cache=True, nogil=True)
+def policy_forward(q, beliefs, out):  # pragma: no cover - compiled
+    """out (T, A, B) = sum_p Q_K(a, p) b_t(p): q (A, P, B), beliefs (T+1, P+1, B) as ``filter_forward`` wrote them
+    (b_t in row t)."""
+    num_actions, cells, batch = q.shape
+    steps = out.shape[0]
+    for t in range(steps):
+        bel = beliefs[t + 1]
+        for a in range(num_actions):
+            o_row, q_row, b_row = out[t, a], q[a, 0], bel[0]
+            for b in range(batch):
+                o_row[b] = q_row[b] * b_row[b]
+            for p in range(1, cells):
+                q_row, b_row = q[a, p], bel[p]
+                for b in range(batch):
+                    o_row[b] += q_row[b] * b_row[b]
+
+
+@njit(cache=True, nogil=True)
+def policy_backward(grad_out, q, beliefs, grad_beliefs, grad_q):  # pragma: no cover - compiled
+    """Backward of ``policy_forward``: grad_out (T, A, B) -> grad_beliefs (T, P, B), grad_q (A, P, B) (written)."""
+    num_actions, cells, batch = q.shape
+    steps = grad_out.shape[0]
+    for p in range(cells):
+        for t in range(steps):
+            gb_row, g_row, q_row = grad_beliefs[t, p], grad_out[t, 0], q[0, p]
+            for b in range(batch):
+                gb_row[b] = q_row[b] * g_row[b]
+            for a in range(1, num_actions):
+                g_row, q_row = grad_out[t, a], q[a, p]
+                for b in range(batch):
+                    gb_row[b] += q_row[b] * g_row[b]
+        for a in range(num_actions):
+            gq_row, g_row, b_row = grad_q[a, p], grad_out[0, a], beliefs[1, p]
+            for b in range(batch):
+                gq_row[b] = b_row[b] * g_row[b]
+            for t in range(1, steps):
+                g_row, b_row = grad_out[t, a], beliefs[t + 1, p]
+                for b in range(batch):
+                    gq_row[b] += b_row[b] * g_row[b]

@@ -30,7 +30,8 @@ import torch
 from torch import nn
 
 from transnet.errors import TransnetError
-from transnet.models.belief_filter import filter_beliefs
+from transnet.models.backend import use_fused
+from transnet.models.belief_filter import filter_and_act, filter_beliefs
 from transnet.models.config import ModelConfig
 from transnet.models.patches import distinct_patches, gather_columns
 from transnet.models.transition import build_transition
@@ -175,6 +176,15 @@ class PlannerFilterNet(nn.Module):
 
     def plan(self, image: torch.Tensor, goal: torch.Tensor, k: int | None = None) -> PlanContext:
         """image, goal (B, H, W) -> PlanContext. k: value-iteration steps (None: cfg, else 3*max(H, W))."""
+        q, z, classes, filter_table = self._plan(image, goal, k, z_cell_major=False)
+        batch, height, width = image.shape
+        return PlanContext(q=q.permute(2, 0, 1).reshape(batch, -1, height, width).contiguous(), z=z, classes=classes,
+                           filter_kernels=filter_table.contiguous(),
+                           kernels_per_patch=self.cfg.kind == "transnet_learned")
+
+    def _plan(self, image: torch.Tensor, goal: torch.Tensor, k: int | None, z_cell_major: bool):
+        """``plan``'s work in value iteration's cell-major layout: (Q_K (A, P, B), Z (O, P, B) if ``z_cell_major``
+        else (B, O, H, W), classes (B, H, W) long, filter table (C, A, 9))."""
         if image.dim() != 3 or goal.shape != image.shape:
             raise TransnetError(f"plan: expected image and goal of the same shape (B, H, W), got "
                                 f"{tuple(image.shape)} and {tuple(goal.shape)}")
@@ -189,15 +199,17 @@ class PlannerFilterNet(nn.Module):
         z_rows = self.f_z(patches[:, :9 * self.cfg.image_channels])  # (U, O)
         cells = height * width
         # value iteration works cell-major (A, P, B); gather R straight into that layout
-        reward = gather_columns(r_rows.t(), inverse.t().reshape(-1)).view(-1, cells, batch)
+        inverse_cm = inverse.t().reshape(-1)
+        reward = gather_columns(r_rows.t(), inverse_cm).view(-1, cells, batch)
         classes, planner_table, filter_table = self.transition.kernels(image)  # (B, H, W), (C, A, 9), (C, A, 9)
         q = value_iteration_cell_major(reward, planner_table, classes.view(batch, cells).t(), height, width, k)
-        # Z gathered channel-first, (O, B*P), and viewed as (B, O, H, W): the observation weighting is then the fast
-        # bmm shape (1, O) @ (O, P) per episode ((P, O) @ (O, 1) is ~6x slower), with no transposing copy
-        z = gather_columns(z_rows.t(), inverse.view(-1)).view(-1, batch, height, width).transpose(0, 1)
-        return PlanContext(q=q.permute(2, 0, 1).reshape(batch, -1, height, width).contiguous(), z=z, classes=classes,
-                           filter_kernels=filter_table.contiguous(),
-                           kernels_per_patch=self.cfg.kind == "transnet_learned")
+        if z_cell_major:  # for ``filter_and_act``
+            z = gather_columns(z_rows.t(), inverse_cm).view(-1, cells, batch)
+        else:
+            # Z gathered channel-first, (O, B*P), and viewed as (B, O, H, W): the observation weighting is then the
+            # fast bmm shape (1, O) @ (O, P) per episode ((P, O) @ (O, 1) is ~6x slower), with no transposing copy
+            z = gather_columns(z_rows.t(), inverse.view(-1)).view(-1, batch, height, width).transpose(0, 1)
+        return q, z, classes, filter_table
 
     # -- filtering and acting ---------------------------------------------------------------------
 
@@ -224,15 +236,19 @@ class PlannerFilterNet(nn.Module):
         ``belief``, detached); actions (B, T) long a_t; obs (B, T, 4) bits of o_t.
         -> logits (B, T, A) (step t predicts a_{t+1}), belief after the last step (B, H, W), detached.
         """
-        ctx = self.plan(image, goal, k)
-        dtype = ctx.q.dtype
         batch, steps = actions.shape
         height, width = image.shape[-2:]
+        dtype = self.f_pi.weight.dtype
         start = isstart.to(torch.bool).view(-1, 1, 1)
         b = torch.where(start, b0.to(dtype), belief.detach().to(dtype))
         # what does not depend on the belief is done for all T steps at once (fewer, larger ops; same values
         # as belief_step/policy step by step): the observation weights Z_o before the filter, the policy after it
         w_obs = self.f_o(obs.reshape(batch * steps, -1).to(dtype)).view(batch, steps, -1)  # (B, T, O)
+        if use_fused(self.f_pi.weight, b, w_obs):  # CPU: filter, Z_o and the policy's sum in one fused Function
+            q_cm, z_cm, classes, filter_table = self._plan(image, goal, k, z_cell_major=True)
+            q, last = filter_and_act(filter_table, classes, b, actions, z_cm, w_obs, q_cm, exact=self.cfg.exact_belief)
+            return self.f_pi(q), last
+        ctx = self.plan(image, goal, k)
         z_obs = torch.bmm(w_obs, ctx.z.view(batch, w_obs.shape[2], -1)).view(batch, steps, height, width)  # Z_o
         beliefs = filter_beliefs(ctx.filter_kernels, ctx.classes, b, actions, z_obs, exact=self.cfg.exact_belief)
         q_cells = ctx.q.reshape(batch, self.cfg.num_actions, -1).transpose(1, 2)  # (B, P, A)

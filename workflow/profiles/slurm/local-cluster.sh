@@ -112,19 +112,21 @@ write_file() {  # write_file PATH MODE OWNER < content: replaces PATH only when 
     say "config: wrote $1"
 }
 
+start_daemon() {  # start_daemon STEP NAME: start /usr/sbin/NAME unless its $RUN/NAME.pid is alive, record that pid
+    local step=$1 name=$2
+    if pid_alive "$RUN/$name.pid"; then say "$step: $name running"; return; fi
+    "/usr/sbin/$name" >"$STATE/$name.log" 2>&1 || fail "$step: $name did not start (see /var/log/slurm/$name.log)"
+    wait_for 60 pid_alive "$RUN/$name.pid" || fail "$step: $name exited (see /var/log/slurm/$name.log)"
+    cp "$RUN/$name.pid" "$STATE/$name.pid"
+    say "$step: $name started"
+}
+
 start_slurmdbd() {
     install -d -o slurm -g slurm -m 755 "$RUN" /var/log/slurm
     if [[ $DBD_CHANGED == 1 ]] && pid_alive "$RUN/slurmdbd.pid"; then
         kill "$(cat "$RUN/slurmdbd.pid")"; wait_for 20 bash -c "! kill -0 $(cat "$RUN/slurmdbd.pid")"
     fi
-    if ! pid_alive "$RUN/slurmdbd.pid"; then
-        /usr/sbin/slurmdbd >"$STATE/slurmdbd.log" 2>&1 || fail "accounting: slurmdbd did not start (see /var/log/slurm/slurmdbd.log)"
-        wait_for 60 pid_alive "$RUN/slurmdbd.pid" || fail "accounting: slurmdbd exited (see /var/log/slurm/slurmdbd.log)"
-        cp "$RUN/slurmdbd.pid" "$STATE/slurmdbd.pid"
-        say "accounting: slurmdbd started"
-    else
-        say "accounting: slurmdbd running"
-    fi
+    start_daemon accounting slurmdbd
     wait_for 60 dbd_ok || fail "accounting: sacctmgr cannot reach slurmdbd (see /var/log/slurm/slurmdbd.log)"
     if ! sacctmgr -n -P show cluster format=cluster | grep -qx "$CLUSTER"; then
         sacctmgr -i add cluster "$CLUSTER" >"$STATE/sacctmgr.log" 2>&1 || fail "accounting: sacctmgr add cluster $CLUSTER ($(tail -1 "$STATE/sacctmgr.log"))"
@@ -176,22 +178,9 @@ start_slurm() {
         wait_for 30 bash -c "! scontrol ping 2>/dev/null | grep -q 'is UP'"
         wait_for 30 bash -c "! { [[ -s $RUN/slurmd.pid ]] && kill -0 \$(cat $RUN/slurmd.pid); }"
     fi
-    if ! ctld_ok; then
-        /usr/sbin/slurmctld >"$STATE/slurmctld.log" 2>&1 || fail "slurm: slurmctld did not start (see /var/log/slurm/slurmctld.log)"
-        wait_for 60 ctld_ok || fail "slurm: slurmctld does not answer scontrol ping (see /var/log/slurm/slurmctld.log)"
-        cp "$RUN/slurmctld.pid" "$STATE/slurmctld.pid"
-        say "slurm: slurmctld started"
-    else
-        say "slurm: slurmctld running"
-    fi
-    if ! pid_alive "$RUN/slurmd.pid"; then
-        /usr/sbin/slurmd >"$STATE/slurmd.log" 2>&1 || fail "slurm: slurmd did not start (see /var/log/slurm/slurmd.log)"
-        wait_for 30 pid_alive "$RUN/slurmd.pid" || fail "slurm: slurmd exited (see /var/log/slurm/slurmd.log)"
-        cp "$RUN/slurmd.pid" "$STATE/slurmd.pid"
-        say "slurm: slurmd started"
-    else
-        say "slurm: slurmd running"
-    fi
+    start_daemon slurm slurmctld
+    wait_for 60 ctld_ok || fail "slurm: slurmctld does not answer scontrol ping (see /var/log/slurm/slurmctld.log)"
+    start_daemon slurm slurmd
     if ! wait_for 60 node_idle; then
         case $(node_state) in
             down* | drain* | drained*)
