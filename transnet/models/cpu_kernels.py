@@ -338,6 +338,8 @@ def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, gra
     kbest = np.empty((9, cells, batch), dtype)
 
     # step K: the incoming gradient is dense over the actions
+    shared = table.shape[0] == 1  # QMDP-Net
+    lane = np.zeros((num_actions if shared else 0, 9, batch), dtype)
     last_v = values[k - 1]
     for p in range(cells):
         for a in range(num_actions):
@@ -352,14 +354,28 @@ def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, gra
                     kn = kern[p if per_cell else 0, a, n, 0]
                     for b in range(batch):
                         d_row[b] += kn * g_row[b]
-        # table gradient: each lane adds to 45 different entries in turn, so the adds pipeline
-        cls = classes[p]
-        for b in range(batch):
-            c = cls[b]
+        if shared:  # one kernel per action: the table gradient is summed in lane vectors, filed below
             for a in range(num_actions):
-                g = grad_q[a, p, b]
+                g_row = grad_q[a, p]
                 for n in range(9):
-                    grad_table[c, a, n] += last_v[nb[n, p], b] * g
+                    v_row, l_row = last_v[nb[n, p]], lane[a, n]
+                    for b in range(batch):
+                        l_row[b] += v_row[b] * g_row[b]
+        else:  # per-lane classes: each lane adds to 45 different entries in turn, so the adds pipeline
+            cls = classes[p]
+            for b in range(batch):
+                c = cls[b]
+                for a in range(num_actions):
+                    g = grad_q[a, p, b]
+                    for n in range(9):
+                        grad_table[c, a, n] += last_v[nb[n, p], b] * g
+    if shared:
+        for a in range(num_actions):
+            for n in range(9):
+                total = 0.0
+                for b in range(batch):
+                    total += lane[a, n, b]
+                grad_table[0, a, n] += total
 
     for p in range(cells):
         for b in range(batch):
@@ -426,6 +442,95 @@ def _columns(classes, act, num_actions, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def _step_weights(flat, act, out):  # pragma: no cover - compiled
+    """out (9, B) = flat[n, act[b]]: each lane's tap weights for its action when there is one class."""
+    for n in range(9):
+        tab, o = flat[n], out[n]
+        for b in range(act.shape[0]):
+            o[b] = tab[act[b]]
+
+
+@njit(cache=True, nogil=True)
+def _filter_forward_shared(flat, nb, actions, z_obs, beliefs, pred, sums):  # pragma: no cover - compiled
+    """``filter_forward`` with one class: the lanes' weights are gathered once per step (``_step_weights``), so
+    the tap loop is a plain vectorised multiply-add. Same sums in the same order: the same bits. (With one
+    class the paper-literal and the exact filter are the same function.)"""
+    steps = actions.shape[0]
+    cells, batch = z_obs.shape[1], z_obs.shape[2]
+    acc = np.empty(batch, z_obs.dtype)
+    total = np.empty(batch, np.float64)
+    wts = np.empty((9, batch), flat.dtype)
+    for t in range(steps):
+        prev, cur = beliefs[t], beliefs[t + 1]
+        _step_weights(flat, actions[t], wts)
+        total[:] = 0
+        for p in range(cells):
+            acc[:] = 0
+            for n in range(9):
+                v_row, w_row = prev[nb[n, p]], wts[n]
+                for b in range(batch):
+                    acc[b] += w_row[b] * v_row[b]
+            pred_row, z_row, w_out = pred[t, p], z_obs[t, p], cur[p]
+            for b in range(batch):
+                pred_row[b] = acc[b]
+                w_out[b] = acc[b] * z_row[b]
+                total[b] += w_out[b]
+        for b in range(batch):
+            sums[t, b] = total[b] + 1e-8
+        for p in range(cells):
+            w_out = cur[p]
+            for b in range(batch):
+                w_out[b] = w_out[b] / sums[t, b]
+
+
+@njit(cache=True, nogil=True)
+def _filter_backward_shared(grad_beliefs, flat, nb, actions, z_obs, beliefs, pred, sums, grad_flat, grad_z,
+                            grad_b0):  # pragma: no cover - compiled
+    """``filter_backward`` with one class. A lane's table column is its action at every cell, so its table gradient
+    is summed over the cells in a lane vector first (vectorised) and filed once per step and lane, instead of one
+    scalar add per (cell, lane, tap) into a handful of entries (a chain of dependent memory adds)."""
+    steps = actions.shape[0]
+    cells, batch = z_obs.shape[1], z_obs.shape[2]
+    dtype = z_obs.dtype
+    carried = np.zeros((cells + 1, batch), dtype)
+    g = np.empty((cells, batch), dtype)
+    du = np.empty((cells, batch), dtype)
+    dot = np.empty(batch, np.float64)
+    wts = np.empty((9, batch), flat.dtype)
+    lane = np.empty((9, batch), dtype)  # per lane and tap: sum over the cells of b_{t-1}(nb(n, p)) dL/du(p)
+    for t in range(steps - 1, -1, -1):
+        cur, prev, act = beliefs[t + 1], beliefs[t], actions[t]
+        _step_weights(flat, act, wts)
+        dot[:] = 0
+        for p in range(cells):
+            for b in range(batch):
+                g[p, b] = grad_beliefs[t, p, b] + carried[p, b]
+                dot[b] += g[p, b] * cur[p, b]
+        for p in range(cells):
+            for b in range(batch):
+                dw = (g[p, b] - dot[b]) / sums[t, b]
+                grad_z[t, p, b] = dw * pred[t, p, b]
+                du[p, b] = dw * z_obs[t, p, b]
+        carried[:] = 0
+        lane[:] = 0
+        for p in range(cells):
+            du_row = du[p]
+            for n in range(9):
+                row = nb[n, p]
+                d_row, w_row, v_row, l_row = carried[row], wts[n], prev[row], lane[n]
+                for b in range(batch):
+                    d_row[b] += w_row[b] * du_row[b]
+                    l_row[b] += v_row[b] * du_row[b]
+        for b in range(batch):
+            a = act[b]
+            for n in range(9):
+                grad_flat[n, a] += lane[n, b]
+    for p in range(cells + 1):
+        for b in range(batch):
+            grad_b0[p, b] = carried[p, b]
+
+
+@njit(cache=True, nogil=True)
 def filter_forward(flat, num_actions, classes, nb, actions, z_obs, beliefs, exact, pred, sums):  # pragma: no cover
     """T belief updates: b_t = normalise(f_T^F(b_{t-1})[a_t] * Z_t) with normalise(w) = w / (sum(w) + 1e-8).
 
@@ -438,6 +543,9 @@ def filter_forward(flat, num_actions, classes, nb, actions, z_obs, beliefs, exac
     each weight is used once, so materialising them (9 per cell and step) would only add memory traffic,
     which dominates on large maps.
     """
+    if flat.shape[1] == num_actions:  # one class (QMDP-Net): a lane's tap weights are the same at every cell
+        _filter_forward_shared(flat, nb, actions, z_obs, beliefs, pred, sums)
+        return
     steps = actions.shape[0]
     cells, batch = z_obs.shape[1], z_obs.shape[2]
     acc = np.empty(batch, z_obs.dtype)
@@ -472,6 +580,9 @@ def filter_backward(grad_beliefs, flat, num_actions, classes, nb, actions, z_obs
                     grad_flat, grad_z, grad_b0):  # pragma: no cover
     """Backward of ``filter_forward``: grad_beliefs (T, P, B) = dL/db_1..b_T -> grad_flat (9, C*A) (added to,
     pass zeros), grad_z (T, P, B) and grad_b0 (P+1, B) (written; row P is scratch)."""
+    if flat.shape[1] == num_actions:  # one class (QMDP-Net), see ``_filter_backward_shared``
+        _filter_backward_shared(grad_beliefs, flat, nb, actions, z_obs, beliefs, pred, sums, grad_flat, grad_z, grad_b0)
+        return
     steps = actions.shape[0]
     cells, batch = z_obs.shape[1], z_obs.shape[2]
     dtype = z_obs.dtype
