@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from transnet.errors import TransnetError
 from transnet.models import ModelConfig, build_model
 from transnet.models import backend as kernel_backend
 from transnet.models.belief_filter import filter_and_act, filter_beliefs
@@ -208,6 +209,20 @@ def test_network_gives_the_same_logits_and_gradients_with_either_backend(monkeyp
             results.append((logits.detach(), belief, *[p.grad.clone() for p in net.parameters()]))
         for fused, tensor in zip(*results):
             torch.testing.assert_close(fused, tensor, rtol=1e-9, atol=1e-11)
+
+
+# --- TransNet's class map -----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("max_feature", [1, 2])
+def test_fused_class_map_equals_the_tensor_path(monkeypatch, max_feature):
+    image = torch.randint(0, max_feature + 1, (6, 5, 7), generator=torch.Generator().manual_seed(max_feature)).float()
+    fused = class_map(image, max_feature)
+    monkeypatch.setenv("TRANSNET_KERNELS", "tensor")
+    tensor = class_map(image, max_feature)
+    assert fused.dtype == torch.long and torch.equal(fused, tensor)
+    monkeypatch.setenv("TRANSNET_KERNELS", "fused")
+    with pytest.raises(TransnetError, match=r"integers in \[0, 1\]"):  # the tensor path's message, from the fused one
+        class_map(torch.full((1, 2, 2), 0.5), 1)
 
 
 # --- distinct patches ---------------------------------------------------------------------------------------

@@ -47,12 +47,12 @@ def cell_kernels(table, classes):  # pragma: no cover - compiled
     cells, batch = classes.shape
     kern = np.empty((cells, num_actions, 9, batch), table.dtype)
     for p in range(cells):
-        cls = classes[p]
-        for a in range(num_actions):
-            for n in range(9):
-                tab, out = table[:, a, n], kern[p, a, n]
-                for b in range(batch):
-                    out[b] = tab[cls[b]]
+        cls, out = classes[p], kern[p]
+        for b in range(batch):  # lane outer: one contiguous (A, 9) block of the table per lane (2x faster than
+            src = table[cls[b]]  # gathering each (a, n) entry across the lanes)
+            for a in range(num_actions):
+                for n in range(9):
+                    out[a, n, b] = src[a, n]
     return kern
 
 
@@ -623,6 +623,31 @@ def filter_backward(grad_beliefs, flat, num_actions, classes, nb, actions, z_obs
     for p in range(cells + 1):
         for b in range(batch):
             grad_b0[p, b] = carried[p, b]
+
+
+# -- TransNet's state classes ---------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def class_map(image, max_feature):  # pragma: no cover - compiled
+    """``transition.class_map`` in one pass: image (B, H, W) float -> (ok, classes (B, H, W) int64). ok is False
+    when a value is not an integer in [0, max_feature] (the caller then raises with the tensor path's message)."""
+    batch, height, width = image.shape
+    out = np.empty((batch, height, width), np.int64)
+    m1 = max_feature + 1
+    for v in image.ravel():
+        if not (v >= 0 and v <= max_feature and v == np.floor(v)):  # also catches NaN
+            return False, out
+    for bi in range(batch):
+        img = image[bi]
+        for i in range(height):
+            for j in range(width):
+                north = np.int64(img[i - 1, j]) if i > 0 else 1  # outside the grid counts as an obstacle
+                south = np.int64(img[i + 1, j]) if i + 1 < height else 1
+                east = np.int64(img[i, j + 1]) if j + 1 < width else 1
+                west = np.int64(img[i, j - 1]) if j > 0 else 1
+                out[bi, i, j] = north + m1 * (south + m1 * (east + m1 * west))
+    return True, out
 
 
 # -- distinct input patches ------------------------------------------------------------------------

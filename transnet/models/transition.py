@@ -32,6 +32,7 @@ import torch
 from torch import nn
 
 from transnet.errors import TransnetError
+from transnet.models.backend import cpu_kernels, use_fused
 
 # tap n <-> (row offset, column offset); the order is the authors' reshape([3, 3, 1, A]) order
 TAP_OFFSETS = tuple((n // 3 - 1, n % 3 - 1) for n in range(9))
@@ -89,6 +90,10 @@ def class_map(image: torch.Tensor, max_feature: int) -> torch.Tensor:
     """
     if image.dim() != 3:
         raise TransnetError(f"class map: expected an image batch (B, H, W), got shape {tuple(image.shape)}")
+    if image.numel() and use_fused(image):  # one pass instead of ~12 tensor ops (same integers)
+        ok, classes = cpu_kernels().class_map(image.detach().contiguous().numpy(), int(max_feature))
+        if ok:
+            return torch.from_numpy(classes)
     if image.numel():
         lo, hi = float(image.min()), float(image.max())
         if lo < 0 or hi > max_feature or not bool(torch.all(image == image.round())):
