@@ -22,24 +22,32 @@ from transnet.models.backend import cpu_kernels, use_fused
 from transnet.models.transition import neighbour_index, predict
 
 
+def _cell_major_inputs(table, classes, b0, actions, height, width, dtype):
+    """What both fused filters hand the kernels: (flat (9, C*A) table, A, classes (P+1, B) with a zero row P for
+    out-of-grid taps, nb (9, P), actions (T, B), beliefs (T+1, P+1, B) tensor with b_0 in row 0, pred (T, P, B),
+    sums (T, B)); numpy views except ``beliefs``."""
+    batch, cells = classes.shape
+    steps = actions.shape[1]
+    nb = neighbour_index(height, width, torch.device("cpu")).numpy()
+    num_classes, num_actions, _ = table.shape
+    flat = table.detach().permute(2, 0, 1).reshape(9, num_classes * num_actions).contiguous().numpy()
+    classes_cm = torch.cat([classes.t(), classes.new_zeros(1, batch)]).contiguous().numpy()
+    beliefs = torch.zeros(steps + 1, cells + 1, batch, dtype=dtype)
+    beliefs[0, :cells] = b0.t()
+    actions_cm = actions.t().contiguous().numpy()
+    pred = torch.empty(steps, cells, batch, dtype=dtype).numpy()
+    sums = torch.empty(steps, batch, dtype=dtype).numpy()
+    return flat, num_actions, classes_cm, nb, actions_cm, beliefs, pred, sums
+
+
 class _FusedFilter(torch.autograd.Function):
     @staticmethod
     def forward(ctx, table, classes, b0, actions, z_obs, height, width, exact):
         # table (C, A, 9); classes (B, P) long; b0 (B, P); actions (B, T) long; z_obs (B, T, P) -> (B, T, P)
-        batch, cells = classes.shape
-        steps = actions.shape[1]
-        dtype = z_obs.dtype
-        nb = neighbour_index(height, width, torch.device("cpu")).numpy()
-        num_classes, num_actions, _ = table.shape
-        flat = table.detach().permute(2, 0, 1).reshape(9, num_classes * num_actions).contiguous().numpy()
-        # cell-major, with a zero row P for out-of-grid taps
-        classes_cm = torch.cat([classes.t(), classes.new_zeros(1, batch)]).contiguous().numpy()
-        beliefs = torch.zeros(steps + 1, cells + 1, batch, dtype=dtype)
-        beliefs[0, :cells] = b0.t()
-        actions_cm = actions.t().contiguous().numpy()
+        cells = classes.shape[1]
+        flat, num_actions, classes_cm, nb, actions_cm, beliefs, pred, sums = _cell_major_inputs(
+            table, classes, b0, actions, height, width, z_obs.dtype)
         z_cm = z_obs.detach().permute(1, 2, 0).contiguous().numpy()  # (T, P, B)
-        pred = torch.empty(steps, cells, batch, dtype=dtype).numpy()
-        sums = torch.empty(steps, batch, dtype=dtype).numpy()
         cpu_kernels().filter_forward(flat, num_actions, classes_cm, nb, actions_cm, z_cm, beliefs.numpy(), exact,
                                      pred, sums)
         if any(ctx.needs_input_grad):
@@ -75,19 +83,12 @@ class _FusedFilterPolicy(torch.autograd.Function):
         batch, cells = classes.shape
         steps = actions.shape[1]
         dtype = z_cm.dtype
-        nb = neighbour_index(height, width, torch.device("cpu")).numpy()
-        num_classes, num_actions, _ = table.shape
-        flat = table.detach().permute(2, 0, 1).reshape(9, num_classes * num_actions).contiguous().numpy()
-        classes_cm = torch.cat([classes.t(), classes.new_zeros(1, batch)]).contiguous().numpy()
-        beliefs = torch.zeros(steps + 1, cells + 1, batch, dtype=dtype)
-        beliefs[0, :cells] = b0.t()
-        actions_cm = actions.t().contiguous().numpy()
+        flat, num_actions, classes_cm, nb, actions_cm, beliefs, pred, sums = _cell_major_inputs(
+            table, classes, b0, actions, height, width, dtype)
         w_cm = w_obs.detach().permute(1, 2, 0).contiguous().numpy()  # (T, O, B)
         z_np, q_np = z_cm.detach().numpy(), q_cm.detach().numpy()
         z_obs = torch.empty(steps, cells, batch, dtype=dtype).numpy()
         kernels.weigh_observations(w_cm, z_np, z_obs)
-        pred = torch.empty(steps, cells, batch, dtype=dtype).numpy()
-        sums = torch.empty(steps, batch, dtype=dtype).numpy()
         beliefs_np = beliefs.numpy()
         kernels.filter_forward(flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs_np, exact, pred, sums)
         policy = torch.empty(steps, q_cm.shape[0], batch, dtype=dtype)
