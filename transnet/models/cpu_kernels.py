@@ -682,14 +682,24 @@ def distinct_patch_rows(x):  # pragma: no cover - compiled
     weights[0] = 1
     for j in range(1, columns):
         weights[j] = weights[j - 1] * base
-    keys = np.zeros(batch * cells, np.int64)
+    # each cell's key, one image row at a time from a zero-padded integer copy of the image (no bounds tests in
+    # the lane loop, so it vectorises: ~2x faster than adding each tap's shifted plane with bounds)
+    keys = np.empty(batch * cells, np.int64)
+    padded = np.zeros((channels, height + 2, width + 2), np.int64)
+    row = np.empty(width, np.int64)
     for bi in range(batch):
         for c in range(channels):
-            for n in range(9):
-                du, dv, w = n // 3 - 1, n % 3 - 1, weights[c * 9 + n]
-                for i in range(max(0, -du), min(height, height - du)):
-                    for j in range(max(0, -dv), min(width, width - dv)):
-                        keys[bi * cells + i * width + j] += np.int64(x[bi, c, i + du, j + dv]) * w
+            for i in range(height):
+                for j in range(width):
+                    padded[c, i + 1, j + 1] = np.int64(x[bi, c, i, j])
+        for i in range(height):
+            row[:] = 0
+            for c in range(channels):
+                for n in range(9):
+                    src, w = padded[c, i + n // 3], weights[c * 9 + n]
+                    for j in range(width):
+                        row[j] += src[j + n % 3] * w
+            keys[bi * cells + i * width:bi * cells + (i + 1) * width] = row
     # distinct keys by open addressing (multiplicative hash), then sorted
     size = 2
     while size < 2 * keys.size:
