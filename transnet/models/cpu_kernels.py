@@ -9,6 +9,8 @@ their autograd nodes, not by arithmetic: fused, a training step takes about half
 * ``vi_forward``/``vi_backward``/``cell_kernels``: ``value_iteration`` (its docstring has the maths and
   the summation-by-parts backward). Per iteration one pass over the cells instead of 6-10 ops.
 * ``filter_forward``/``filter_backward``: ``belief_filter.filter_beliefs`` over a BPTT block.
+* ``weigh_observations``/``policy_forward`` and their backwards: the observation weighting Z_t before the filter
+  and the policy's Q-belief sum after it (``belief_filter.filter_and_act``, the training forward).
 * ``distinct_patch_rows``: ``patches.distinct_patches`` with a hash table instead of a sort.
 * ``gather_columns``/``scatter_add_columns``: ``patches.gather_columns`` (f_R and f_Z of the distinct patches
   gathered back to every cell) and its backward.
@@ -45,12 +47,12 @@ def cell_kernels(table, classes):  # pragma: no cover - compiled
     cells, batch = classes.shape
     kern = np.empty((cells, num_actions, 9, batch), table.dtype)
     for p in range(cells):
-        cls = classes[p]
-        for a in range(num_actions):
-            for n in range(9):
-                tab, out = table[:, a, n], kern[p, a, n]
-                for b in range(batch):
-                    out[b] = tab[cls[b]]
+        cls, out = classes[p], kern[p]
+        for b in range(batch):  # lane outer: one contiguous (A, 9) block of the table per lane (2x faster than
+            src = table[cls[b]]  # gathering each (a, n) entry across the lanes)
+            for a in range(num_actions):
+                for n in range(9):
+                    out[a, n, b] = src[a, n]
     return kern
 
 
@@ -336,6 +338,8 @@ def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, gra
     kbest = np.empty((9, cells, batch), dtype)
 
     # step K: the incoming gradient is dense over the actions
+    shared = table.shape[0] == 1  # QMDP-Net
+    lane = np.zeros((num_actions if shared else 0, 9, batch), dtype)
     last_v = values[k - 1]
     for p in range(cells):
         for a in range(num_actions):
@@ -350,14 +354,28 @@ def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, gra
                     kn = kern[p if per_cell else 0, a, n, 0]
                     for b in range(batch):
                         d_row[b] += kn * g_row[b]
-        # table gradient: each lane adds to 45 different entries in turn, so the adds pipeline
-        cls = classes[p]
-        for b in range(batch):
-            c = cls[b]
+        if shared:  # one kernel per action: the table gradient is summed in lane vectors, filed below
             for a in range(num_actions):
-                g = grad_q[a, p, b]
+                g_row = grad_q[a, p]
                 for n in range(9):
-                    grad_table[c, a, n] += last_v[nb[n, p], b] * g
+                    v_row, l_row = last_v[nb[n, p]], lane[a, n]
+                    for b in range(batch):
+                        l_row[b] += v_row[b] * g_row[b]
+        else:  # per-lane classes: each lane adds to 45 different entries in turn, so the adds pipeline
+            cls = classes[p]
+            for b in range(batch):
+                c = cls[b]
+                for a in range(num_actions):
+                    g = grad_q[a, p, b]
+                    for n in range(9):
+                        grad_table[c, a, n] += last_v[nb[n, p], b] * g
+    if shared:
+        for a in range(num_actions):
+            for n in range(9):
+                total = 0.0
+                for b in range(batch):
+                    total += lane[a, n, b]
+                grad_table[0, a, n] += total
 
     for p in range(cells):
         for b in range(batch):
@@ -424,6 +442,95 @@ def _columns(classes, act, num_actions, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def _step_weights(flat, act, out):  # pragma: no cover - compiled
+    """out (9, B) = flat[n, act[b]]: each lane's tap weights for its action when there is one class."""
+    for n in range(9):
+        tab, o = flat[n], out[n]
+        for b in range(act.shape[0]):
+            o[b] = tab[act[b]]
+
+
+@njit(cache=True, nogil=True)
+def _filter_forward_shared(flat, nb, actions, z_obs, beliefs, pred, sums):  # pragma: no cover - compiled
+    """``filter_forward`` with one class: the lanes' weights are gathered once per step (``_step_weights``), so
+    the tap loop is a plain vectorised multiply-add. Same sums in the same order: the same bits. (With one
+    class the paper-literal and the exact filter are the same function.)"""
+    steps = actions.shape[0]
+    cells, batch = z_obs.shape[1], z_obs.shape[2]
+    acc = np.empty(batch, z_obs.dtype)
+    total = np.empty(batch, np.float64)
+    wts = np.empty((9, batch), flat.dtype)
+    for t in range(steps):
+        prev, cur = beliefs[t], beliefs[t + 1]
+        _step_weights(flat, actions[t], wts)
+        total[:] = 0
+        for p in range(cells):
+            acc[:] = 0
+            for n in range(9):
+                v_row, w_row = prev[nb[n, p]], wts[n]
+                for b in range(batch):
+                    acc[b] += w_row[b] * v_row[b]
+            pred_row, z_row, w_out = pred[t, p], z_obs[t, p], cur[p]
+            for b in range(batch):
+                pred_row[b] = acc[b]
+                w_out[b] = acc[b] * z_row[b]
+                total[b] += w_out[b]
+        for b in range(batch):
+            sums[t, b] = total[b] + 1e-8
+        for p in range(cells):
+            w_out = cur[p]
+            for b in range(batch):
+                w_out[b] = w_out[b] / sums[t, b]
+
+
+@njit(cache=True, nogil=True)
+def _filter_backward_shared(grad_beliefs, flat, nb, actions, z_obs, beliefs, pred, sums, grad_flat, grad_z,
+                            grad_b0):  # pragma: no cover - compiled
+    """``filter_backward`` with one class. A lane's table column is its action at every cell, so its table gradient
+    is summed over the cells in a lane vector first (vectorised) and filed once per step and lane, instead of one
+    scalar add per (cell, lane, tap) into a handful of entries (a chain of dependent memory adds)."""
+    steps = actions.shape[0]
+    cells, batch = z_obs.shape[1], z_obs.shape[2]
+    dtype = z_obs.dtype
+    carried = np.zeros((cells + 1, batch), dtype)
+    g = np.empty((cells, batch), dtype)
+    du = np.empty((cells, batch), dtype)
+    dot = np.empty(batch, np.float64)
+    wts = np.empty((9, batch), flat.dtype)
+    lane = np.empty((9, batch), dtype)  # per lane and tap: sum over the cells of b_{t-1}(nb(n, p)) dL/du(p)
+    for t in range(steps - 1, -1, -1):
+        cur, prev, act = beliefs[t + 1], beliefs[t], actions[t]
+        _step_weights(flat, act, wts)
+        dot[:] = 0
+        for p in range(cells):
+            for b in range(batch):
+                g[p, b] = grad_beliefs[t, p, b] + carried[p, b]
+                dot[b] += g[p, b] * cur[p, b]
+        for p in range(cells):
+            for b in range(batch):
+                dw = (g[p, b] - dot[b]) / sums[t, b]
+                grad_z[t, p, b] = dw * pred[t, p, b]
+                du[p, b] = dw * z_obs[t, p, b]
+        carried[:] = 0
+        lane[:] = 0
+        for p in range(cells):
+            du_row = du[p]
+            for n in range(9):
+                row = nb[n, p]
+                d_row, w_row, v_row, l_row = carried[row], wts[n], prev[row], lane[n]
+                for b in range(batch):
+                    d_row[b] += w_row[b] * du_row[b]
+                    l_row[b] += v_row[b] * du_row[b]
+        for b in range(batch):
+            a = act[b]
+            for n in range(9):
+                grad_flat[n, a] += lane[n, b]
+    for p in range(cells + 1):
+        for b in range(batch):
+            grad_b0[p, b] = carried[p, b]
+
+
+@njit(cache=True, nogil=True)
 def filter_forward(flat, num_actions, classes, nb, actions, z_obs, beliefs, exact, pred, sums):  # pragma: no cover
     """T belief updates: b_t = normalise(f_T^F(b_{t-1})[a_t] * Z_t) with normalise(w) = w / (sum(w) + 1e-8).
 
@@ -436,6 +543,9 @@ def filter_forward(flat, num_actions, classes, nb, actions, z_obs, beliefs, exac
     each weight is used once, so materialising them (9 per cell and step) would only add memory traffic,
     which dominates on large maps.
     """
+    if flat.shape[1] == num_actions:  # one class (QMDP-Net): a lane's tap weights are the same at every cell
+        _filter_forward_shared(flat, nb, actions, z_obs, beliefs, pred, sums)
+        return
     steps = actions.shape[0]
     cells, batch = z_obs.shape[1], z_obs.shape[2]
     acc = np.empty(batch, z_obs.dtype)
@@ -470,6 +580,9 @@ def filter_backward(grad_beliefs, flat, num_actions, classes, nb, actions, z_obs
                     grad_flat, grad_z, grad_b0):  # pragma: no cover
     """Backward of ``filter_forward``: grad_beliefs (T, P, B) = dL/db_1..b_T -> grad_flat (9, C*A) (added to,
     pass zeros), grad_z (T, P, B) and grad_b0 (P+1, B) (written; row P is scratch)."""
+    if flat.shape[1] == num_actions:  # one class (QMDP-Net), see ``_filter_backward_shared``
+        _filter_backward_shared(grad_beliefs, flat, nb, actions, z_obs, beliefs, pred, sums, grad_flat, grad_z, grad_b0)
+        return
     steps = actions.shape[0]
     cells, batch = z_obs.shape[1], z_obs.shape[2]
     dtype = z_obs.dtype
@@ -478,6 +591,7 @@ def filter_backward(grad_beliefs, flat, num_actions, classes, nb, actions, z_obs
     du = np.empty((cells, batch), dtype)
     dot = np.empty(batch, np.float64)
     col = np.empty((cells + 1, batch), np.int32)
+    grad_t = np.zeros((0 if exact else grad_flat.shape[1], 9), grad_flat.dtype)  # paper-literal: (C*A, 9)
     for t in range(steps - 1, -1, -1):
         cur, prev = beliefs[t + 1], beliefs[t]
         _columns(classes, actions[t], num_actions, col)
@@ -504,12 +618,45 @@ def filter_backward(grad_beliefs, flat, num_actions, classes, nb, actions, z_obs
         for p in range(cells):  # table gradient: 9 different entries per lane in turn, so the adds pipeline
             for b in range(batch):
                 d = du[p, b]
-                for n in range(9):
-                    row = nb[n, p]
-                    grad_flat[n, col[row, b] if exact else col[p, b]] += prev[row, b] * d
+                if exact:
+                    for n in range(9):
+                        row = nb[n, p]
+                        grad_flat[n, col[row, b]] += prev[row, b] * d
+                else:  # one column per lane: its 9 taps are adjacent in the transposed buffer (~20 % faster)
+                    g_col = grad_t[col[p, b]]
+                    for n in range(9):
+                        g_col[n] += prev[nb[n, p], b] * d
+    for j in range(grad_t.shape[0]):
+        for n in range(9):
+            grad_flat[n, j] += grad_t[j, n]
     for p in range(cells + 1):
         for b in range(batch):
             grad_b0[p, b] = carried[p, b]
+
+
+# -- TransNet's state classes ---------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def class_map(image, max_feature):  # pragma: no cover - compiled
+    """``transition.class_map`` in one pass: image (B, H, W) float -> (ok, classes (B, H, W) int64). ok is False
+    when a value is not an integer in [0, max_feature] (the caller then raises with the tensor path's message)."""
+    batch, height, width = image.shape
+    out = np.empty((batch, height, width), np.int64)
+    m1 = max_feature + 1
+    for v in image.ravel():
+        if not (v >= 0 and v <= max_feature and v == np.floor(v)):  # also catches NaN
+            return False, out
+    for bi in range(batch):
+        img = image[bi]
+        for i in range(height):
+            for j in range(width):
+                north = np.int64(img[i - 1, j]) if i > 0 else 1  # outside the grid counts as an obstacle
+                south = np.int64(img[i + 1, j]) if i + 1 < height else 1
+                east = np.int64(img[i, j + 1]) if j + 1 < width else 1
+                west = np.int64(img[i, j - 1]) if j > 0 else 1
+                out[bi, i, j] = north + m1 * (south + m1 * (east + m1 * west))
+    return True, out
 
 
 # -- distinct input patches ------------------------------------------------------------------------
@@ -535,14 +682,24 @@ def distinct_patch_rows(x):  # pragma: no cover - compiled
     weights[0] = 1
     for j in range(1, columns):
         weights[j] = weights[j - 1] * base
-    keys = np.zeros(batch * cells, np.int64)
+    # each cell's key, one image row at a time from a zero-padded integer copy of the image (no bounds tests in
+    # the lane loop, so it vectorises: ~2x faster than adding each tap's shifted plane with bounds)
+    keys = np.empty(batch * cells, np.int64)
+    padded = np.zeros((channels, height + 2, width + 2), np.int64)
+    row = np.empty(width, np.int64)
     for bi in range(batch):
         for c in range(channels):
-            for n in range(9):
-                du, dv, w = n // 3 - 1, n % 3 - 1, weights[c * 9 + n]
-                for i in range(max(0, -du), min(height, height - du)):
-                    for j in range(max(0, -dv), min(width, width - dv)):
-                        keys[bi * cells + i * width + j] += np.int64(x[bi, c, i + du, j + dv]) * w
+            for i in range(height):
+                for j in range(width):
+                    padded[c, i + 1, j + 1] = np.int64(x[bi, c, i, j])
+        for i in range(height):
+            row[:] = 0
+            for c in range(channels):
+                for n in range(9):
+                    src, w = padded[c, i + n // 3], weights[c * 9 + n]
+                    for j in range(width):
+                        row[j] += src[j + n % 3] * w
+            keys[bi * cells + i * width:bi * cells + (i + 1) * width] = row
     # distinct keys by open addressing (multiplicative hash), then sorted
     size = 2
     while size < 2 * keys.size:
@@ -601,3 +758,84 @@ def scatter_add_columns(grad, index, out):  # pragma: no cover - compiled
         g, o = grad[r], out[r]
         for x in range(index.shape[0]):
             o[index[x]] += g[x]
+
+
+# -- observation weighting and policy contraction (the rest of a training step's forward, cell-major) ------
+
+
+@njit(cache=True, nogil=True)
+def weigh_observations(w, z, out):  # pragma: no cover - compiled
+    """out (T, P, B) = Z_t(p) = sum_o w[t, o] * z[o, p]: w (T, O, B) = f_O(o_t), z (O, P, B) = f_Z."""
+    steps, num_obs, batch = w.shape
+    cells = z.shape[1]
+    for t in range(steps):
+        for p in range(cells):
+            o_row, w_row, z_row = out[t, p], w[t, 0], z[0, p]
+            for b in range(batch):
+                o_row[b] = w_row[b] * z_row[b]
+            for o in range(1, num_obs):
+                w_row, z_row = w[t, o], z[o, p]
+                for b in range(batch):
+                    o_row[b] += w_row[b] * z_row[b]
+
+
+@njit(cache=True, nogil=True)
+def weigh_observations_backward(grad_out, w, z, grad_w, grad_z):  # pragma: no cover - compiled
+    """Backward of ``weigh_observations``: grad_out (T, P, B) -> grad_w (T, O, B), grad_z (O, P, B) (written)."""
+    steps, num_obs, batch = w.shape
+    cells = z.shape[1]
+    grad_w[:] = 0
+    for o in range(num_obs):
+        for p in range(cells):
+            z_row, gz_row = z[o, p], grad_z[o, p]
+            g_row, w_row, gw_row = grad_out[0, p], w[0, o], grad_w[0, o]
+            for b in range(batch):
+                gz_row[b] = w_row[b] * g_row[b]
+                gw_row[b] += z_row[b] * g_row[b]
+            for t in range(1, steps):
+                g_row, w_row, gw_row = grad_out[t, p], w[t, o], grad_w[t, o]
+                for b in range(batch):
+                    gz_row[b] += w_row[b] * g_row[b]
+                    gw_row[b] += z_row[b] * g_row[b]
+
+
+@njit(cache=True, nogil=True)
+def policy_forward(q, beliefs, out):  # pragma: no cover - compiled
+    """out (T, A, B) = sum_p Q_K(a, p) b_t(p): q (A, P, B), beliefs (T+1, P+1, B) as ``filter_forward`` wrote them
+    (b_t in row t)."""
+    num_actions, cells, batch = q.shape
+    steps = out.shape[0]
+    for t in range(steps):
+        bel = beliefs[t + 1]
+        for a in range(num_actions):
+            o_row, q_row, b_row = out[t, a], q[a, 0], bel[0]
+            for b in range(batch):
+                o_row[b] = q_row[b] * b_row[b]
+            for p in range(1, cells):
+                q_row, b_row = q[a, p], bel[p]
+                for b in range(batch):
+                    o_row[b] += q_row[b] * b_row[b]
+
+
+@njit(cache=True, nogil=True)
+def policy_backward(grad_out, q, beliefs, grad_beliefs, grad_q):  # pragma: no cover - compiled
+    """Backward of ``policy_forward``: grad_out (T, A, B) -> grad_beliefs (T, P, B), grad_q (A, P, B) (written)."""
+    num_actions, cells, batch = q.shape
+    steps = grad_out.shape[0]
+    for p in range(cells):
+        for t in range(steps):
+            gb_row, g_row, q_row = grad_beliefs[t, p], grad_out[t, 0], q[0, p]
+            for b in range(batch):
+                gb_row[b] = q_row[b] * g_row[b]
+            for a in range(1, num_actions):
+                g_row, q_row = grad_out[t, a], q[a, p]
+                for b in range(batch):
+                    gb_row[b] += q_row[b] * g_row[b]
+        for a in range(num_actions):
+            gq_row, g_row, b_row = grad_q[a, p], grad_out[0, a], beliefs[1, p]
+            for b in range(batch):
+                gq_row[b] = b_row[b] * g_row[b]
+            for t in range(1, steps):
+                g_row, b_row = grad_out[t, a], beliefs[t + 1, p]
+                for b in range(batch):
+                    gq_row[b] += b_row[b] * g_row[b]
