@@ -442,6 +442,43 @@ def _columns(classes, act, num_actions, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def _weigh_cell(acc, z_row, pred_row, w_row, total):  # pragma: no cover - compiled
+    """One cell of a filter step: pred = acc (f_T^F(b)[a]), w = pred * Z, and w added to each lane's total."""
+    for b in range(acc.shape[0]):
+        pred_row[b] = acc[b]
+        w_row[b] = acc[b] * z_row[b]
+        total[b] += w_row[b]
+
+
+@njit(cache=True, nogil=True)
+def _normalise_step(cur, cells, total, sums_t):  # pragma: no cover - compiled
+    """b_t = w / (sum(w) + 1e-8) in place on rows 0..P-1 of cur; sums_t (B,) gets the denominators."""
+    for b in range(total.shape[0]):
+        sums_t[b] = total[b] + 1e-8
+    for p in range(cells):
+        w_row = cur[p]
+        for b in range(total.shape[0]):
+            w_row[b] = w_row[b] / sums_t[b]
+
+
+@njit(cache=True, nogil=True)
+def _normalise_step_backward(grad_t, carried, cur, pred_t, z_t, sums_t, g, dot, grad_z_t, du):  # pragma: no cover
+    """Backward of ``_weigh_cell`` + ``_normalise_step`` for one step: G = dL/db_t (grad_t + carried from step
+    t+1) -> dL/dw = (G - <G, b_t>) / s, grad_z_t = dL/dw * pred, du = dL/dw * Z (all written)."""
+    cells, batch = g.shape
+    dot[:] = 0
+    for p in range(cells):
+        for b in range(batch):
+            g[p, b] = grad_t[p, b] + carried[p, b]
+            dot[b] += g[p, b] * cur[p, b]
+    for p in range(cells):
+        for b in range(batch):
+            dw = (g[p, b] - dot[b]) / sums_t[b]
+            grad_z_t[p, b] = dw * pred_t[p, b]
+            du[p, b] = dw * z_t[p, b]
+
+
+@njit(cache=True, nogil=True)
 def _step_weights(flat, act, out):  # pragma: no cover - compiled
     """out (9, B) = flat[n, act[b]]: each lane's tap weights for its action when there is one class."""
     for n in range(9):
@@ -470,17 +507,8 @@ def _filter_forward_shared(flat, nb, actions, z_obs, beliefs, pred, sums):  # pr
                 v_row, w_row = prev[nb[n, p]], wts[n]
                 for b in range(batch):
                     acc[b] += w_row[b] * v_row[b]
-            pred_row, z_row, w_out = pred[t, p], z_obs[t, p], cur[p]
-            for b in range(batch):
-                pred_row[b] = acc[b]
-                w_out[b] = acc[b] * z_row[b]
-                total[b] += w_out[b]
-        for b in range(batch):
-            sums[t, b] = total[b] + 1e-8
-        for p in range(cells):
-            w_out = cur[p]
-            for b in range(batch):
-                w_out[b] = w_out[b] / sums[t, b]
+            _weigh_cell(acc, z_obs[t, p], pred[t, p], cur[p], total)
+        _normalise_step(cur, cells, total, sums[t])
 
 
 @njit(cache=True, nogil=True)
@@ -501,16 +529,7 @@ def _filter_backward_shared(grad_beliefs, flat, nb, actions, z_obs, beliefs, pre
     for t in range(steps - 1, -1, -1):
         cur, prev, act = beliefs[t + 1], beliefs[t], actions[t]
         _step_weights(flat, act, wts)
-        dot[:] = 0
-        for p in range(cells):
-            for b in range(batch):
-                g[p, b] = grad_beliefs[t, p, b] + carried[p, b]
-                dot[b] += g[p, b] * cur[p, b]
-        for p in range(cells):
-            for b in range(batch):
-                dw = (g[p, b] - dot[b]) / sums[t, b]
-                grad_z[t, p, b] = dw * pred[t, p, b]
-                du[p, b] = dw * z_obs[t, p, b]
+        _normalise_step_backward(grad_beliefs[t], carried, cur, pred[t], z_obs[t], sums[t], g, dot, grad_z[t], du)
         carried[:] = 0
         lane[:] = 0
         for p in range(cells):
@@ -562,17 +581,8 @@ def filter_forward(flat, num_actions, classes, nb, actions, z_obs, beliefs, exac
                 c_row, v_row, tab = (col[row] if exact else col[p]), prev[row], flat[n]
                 for b in range(batch):
                     acc[b] += tab[c_row[b]] * v_row[b]
-            pred_row, z_row, w_row = pred[t, p], z_obs[t, p], cur[p]
-            for b in range(batch):
-                pred_row[b] = acc[b]
-                w_row[b] = acc[b] * z_row[b]
-                total[b] += w_row[b]
-        for b in range(batch):
-            sums[t, b] = total[b] + 1e-8
-        for p in range(cells):
-            w_row = cur[p]
-            for b in range(batch):
-                w_row[b] = w_row[b] / sums[t, b]
+            _weigh_cell(acc, z_obs[t, p], pred[t, p], cur[p], total)
+        _normalise_step(cur, cells, total, sums[t])
 
 
 @njit(cache=True, nogil=True)
@@ -595,17 +605,7 @@ def filter_backward(grad_beliefs, flat, num_actions, classes, nb, actions, z_obs
     for t in range(steps - 1, -1, -1):
         cur, prev = beliefs[t + 1], beliefs[t]
         _columns(classes, actions[t], num_actions, col)
-        # b_t = w / s: dL/dw = (G - <G, b_t>) / s, with G = dL/db_t
-        dot[:] = 0
-        for p in range(cells):
-            for b in range(batch):
-                g[p, b] = grad_beliefs[t, p, b] + carried[p, b]
-                dot[b] += g[p, b] * cur[p, b]
-        for p in range(cells):
-            for b in range(batch):
-                dw = (g[p, b] - dot[b]) / sums[t, b]
-                grad_z[t, p, b] = dw * pred[t, p, b]
-                du[p, b] = dw * z_obs[t, p, b]
+        _normalise_step_backward(grad_beliefs[t], carried, cur, pred[t], z_obs[t], sums[t], g, dot, grad_z[t], du)
         # pred(p) = sum_n flat[n, col] * b_{t-1}(nb(n, p))
         carried[:] = 0
         for p in range(cells):
