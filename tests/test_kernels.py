@@ -294,3 +294,29 @@ def test_without_numba_the_tensor_ops_run_with_one_warning(monkeypatch):
         kernel_backend.use_fused(x, choice="fused")
     table, classes, b0, actions, z_obs = filter_inputs(16, seed=1)
     assert filter_beliefs(table, classes, b0, actions, z_obs).shape == (3, 4, 5, 6)  # tensor ops
+
+
+def test_every_kernel_is_compiled_with_noalias():
+    """cpu_kernels.kernel sets numba's ``noalias`` flag (LLVM ``noalias`` on array data pointers): without it the
+    lane loops pay runtime overlap tests per cell (~1.5x on TransNet's value iteration). A numba that drops the
+    flag hook would leave the kernels correct but slow; this test says so."""
+    import numpy as np
+    from numba.core.registry import CPUDispatcher
+
+    from transnet.models import cpu_kernels
+
+    dispatchers = [v for v in vars(cpu_kernels).values() if isinstance(v, CPUDispatcher)]
+    assert len(dispatchers) >= 20
+    assert all(d._compiler._customize_flags is cpu_kernels._with_noalias for d in dispatchers)
+
+    def double(a, out):
+        for i in range(a.shape[0]):
+            out[i] = 2 * a[i]
+
+    fresh = cpu_kernels.kernel(double, cache=False)  # not cached: numba only shows the IR of what it compiled
+    out = np.zeros(3)
+    fresh(np.arange(3.0), out)
+    assert out.tolist() == [0.0, 2.0, 4.0]
+    header = next(line for line in fresh.inspect_llvm(fresh.signatures[0]).splitlines() if line.startswith("define"))
+    data_args = [arg for arg in header.split(",") if "%arg.a.4" in arg or "%arg.out.4" in arg]  # the data pointers
+    assert len(data_args) == 2 and all("noalias" in arg for arg in data_args), header

@@ -36,10 +36,35 @@ propagates to V (``torch.amax``).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit as _numba_njit
 
 
-@njit(cache=True, nogil=True)
+def _with_noalias(flags):
+    flags.noalias = True
+    return flags
+
+
+def kernel(func, cache: bool = True):
+    """``numba.njit(cache=True, nogil=True)``, and LLVM ``noalias`` on the function's array arguments.
+
+    Without ``noalias`` LLVM must assume that any two array arguments may overlap, so before each vectorised
+    lane loop it tests every written row against every row read (~100 pointer pairs in a value-iteration cell
+    with per-lane kernels: a few hundred instructions per cell, as many as the loop itself). With it the
+    tests go: TransNet's value iteration forward ~1.5x faster, its backward and the filter's ~1.2x (same
+    bits). The contract, which every caller in this package keeps (the kernels are only called from
+    ``transnet.models``): an array a kernel writes never overlaps another array argument of the same call
+    (distinct rows of one array are fine). numba exposes ``noalias`` as a compiler flag, not as an ``njit``
+    option, so it is set through the dispatcher's flag hook; without that hook (another numba) the kernels are
+    compiled as plain ``njit``, correct and slower (``tests/test_kernels.py`` checks that the flag is set).
+    """
+    dispatcher = _numba_njit(cache=cache, nogil=True)(func)
+    compiler = getattr(dispatcher, "_compiler", None)
+    if compiler is not None and hasattr(compiler, "_customize_flags"):
+        compiler._customize_flags = _with_noalias
+    return dispatcher
+
+
+@kernel
 def cell_kernels(table, classes):  # pragma: no cover - compiled
     """table (C, A, 9), classes (P, L) -> (P, A, 9, L): the kernel each cell uses for each action (L = B, or 1
     when every lane has the same map). Cell first, so that a pass over the cells streams it in order."""
@@ -56,7 +81,7 @@ def cell_kernels(table, classes):  # pragma: no cover - compiled
     return kern
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _vi_forward5(reward, kern, nb, k, values, best, q_out):  # pragma: no cover - compiled
     """``vi_forward`` for A = 5 (both networks): per cell one pass over the lanes computes the 5 actions' Q
     from the same 9 neighbour values and keeps their max and first argmax (``_cell5_*``), instead of a pass
@@ -88,7 +113,7 @@ def _vi_forward5(reward, kern, nb, k, values, best, q_out):  # pragma: no cover 
                     _cell5_shared_max(src, nbt[p], reward, p, kc, values[it % nvals, p], best[(it - 1) % nbest, p])
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _cell5_first(reward, p, dst, arg):  # pragma: no cover - compiled
     """V_1 = max_a R and its first argmax for one cell."""
     r0, r1, r2, r3, r4 = reward[0, p], reward[1, p], reward[2, p], reward[3, p], reward[4, p]
@@ -111,7 +136,7 @@ def _cell5_first(reward, p, dst, arg):  # pragma: no cover - compiled
         arg[b] = i
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _cell5_shared_max(src, nbp, reward, p, kc, dst, arg):  # pragma: no cover - compiled
     """V and the first maximal action of one cell, kernels shared by the lanes (kc (A, 9))."""
     s0, s1, s2, s3, s4, s5, s6, s7, s8 = (src[nbp[0]], src[nbp[1]], src[nbp[2]], src[nbp[3]], src[nbp[4]], src[nbp[5]],
@@ -151,7 +176,7 @@ def _cell5_shared_max(src, nbp, reward, p, kc, dst, arg):  # pragma: no cover - 
         arg[b] = i
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _cell5_shared_q(src, nbp, reward, p, kc, q_out):  # pragma: no cover - compiled
     """Q_K of one cell, kernels shared by the lanes (kc (A, 9))."""
     s0, s1, s2, s3, s4, s5, s6, s7, s8 = (src[nbp[0]], src[nbp[1]], src[nbp[2]], src[nbp[3]], src[nbp[4]], src[nbp[5]],
@@ -182,7 +207,7 @@ def _cell5_shared_q(src, nbp, reward, p, kc, q_out):  # pragma: no cover - compi
         o4[b] = q4
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _cell5_lane_max(src, nbp, reward, p, kp, dst, arg):  # pragma: no cover - compiled
     """V and the first maximal action of one cell, per-lane kernels (kp (A, 9, B))."""
     s0, s1, s2, s3, s4, s5, s6, s7, s8 = (src[nbp[0]], src[nbp[1]], src[nbp[2]], src[nbp[3]], src[nbp[4]], src[nbp[5]],
@@ -212,7 +237,7 @@ def _cell5_lane_max(src, nbp, reward, p, kp, dst, arg):  # pragma: no cover - co
         arg[b] = i
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _cell5_lane_q(src, nbp, reward, p, kp, q_out):  # pragma: no cover - compiled
     """Q_K of one cell, per-lane kernels (kp (A, 9, B))."""
     s0, s1, s2, s3, s4, s5, s6, s7, s8 = (src[nbp[0]], src[nbp[1]], src[nbp[2]], src[nbp[3]], src[nbp[4]], src[nbp[5]],
@@ -234,7 +259,7 @@ def _cell5_lane_q(src, nbp, reward, p, kp, q_out):  # pragma: no cover - compile
 
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def vi_forward(reward, kern, nb, k, values, best, q_out):  # pragma: no cover - compiled
     """Q_K into ``q_out`` (A, P, B), and V_it into values[it % len(values)] for it = 1..K-1 (pass K rows to
     keep them all, 2 to ping-pong), the first maximal action into best[(it - 1) % len(best)] (pass K-1 rows to
@@ -248,7 +273,7 @@ def vi_forward(reward, kern, nb, k, values, best, q_out):  # pragma: no cover - 
         _vi_forward_any(reward, kern, nb, k, values, best, q_out)
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _vi_forward_any(reward, kern, nb, k, values, best, q_out):  # pragma: no cover - compiled
     """``vi_forward`` for any number of actions: per cell and action one pass over the lanes, then the max."""
     num_actions, cells, batch = reward.shape
@@ -309,7 +334,7 @@ def _vi_forward_any(reward, kern, nb, k, values, best, q_out):  # pragma: no cov
                         arg[b] = am[b]
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, grad_table):  # pragma: no cover
     """grad_q (A, P, B) = dL/dQ_K -> grad_reward (A, P, B) (written) and grad_table (C, A, 9) (added to,
     pass zeros). ``values`` (K, P+1, B) and ``best`` (K-1, P, B) as ``vi_forward`` wrote them (all rows
@@ -431,7 +456,7 @@ def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, gra
 # -- belief filter ---------------------------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _columns(classes, act, num_actions, out):  # pragma: no cover - compiled
     """out (P+1, B) int32 = classes * A + act: each lane's column of the flat (9, C*A) kernel table."""
     rows, batch = classes.shape
@@ -441,7 +466,7 @@ def _columns(classes, act, num_actions, out):  # pragma: no cover - compiled
             o[b] = cls[b] * num_actions + act[b]
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _weigh_cell(acc, z_row, pred_row, w_row, total):  # pragma: no cover - compiled
     """One cell of a filter step: pred = acc (f_T^F(b)[a]), w = pred * Z, and w added to each lane's total."""
     for b in range(acc.shape[0]):
@@ -450,7 +475,7 @@ def _weigh_cell(acc, z_row, pred_row, w_row, total):  # pragma: no cover - compi
         total[b] += w_row[b]
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _normalise_step(cur, cells, total, sums_t):  # pragma: no cover - compiled
     """b_t = w / (sum(w) + 1e-8) in place on rows 0..P-1 of cur; sums_t (B,) gets the denominators."""
     for b in range(total.shape[0]):
@@ -461,7 +486,7 @@ def _normalise_step(cur, cells, total, sums_t):  # pragma: no cover - compiled
             w_row[b] = w_row[b] / sums_t[b]
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _normalise_step_backward(grad_t, carried, cur, pred_t, z_t, sums_t, g, dot, grad_z_t, du):  # pragma: no cover
     """Backward of ``_weigh_cell`` + ``_normalise_step`` for one step: G = dL/db_t (grad_t + carried from step
     t+1) -> dL/dw = (G - <G, b_t>) / s, grad_z_t = dL/dw * pred, du = dL/dw * Z (all written)."""
@@ -478,7 +503,7 @@ def _normalise_step_backward(grad_t, carried, cur, pred_t, z_t, sums_t, g, dot, 
             du[p, b] = dw * z_t[p, b]
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _step_weights(flat, act, out):  # pragma: no cover - compiled
     """out (9, B) = flat[n, act[b]]: each lane's tap weights for its action when there is one class."""
     for n in range(9):
@@ -487,7 +512,7 @@ def _step_weights(flat, act, out):  # pragma: no cover - compiled
             o[b] = tab[act[b]]
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _filter_forward_shared(flat, nb, actions, z_obs, beliefs, pred, sums):  # pragma: no cover - compiled
     """``filter_forward`` with one class: the lanes' weights are gathered once per step (``_step_weights``), so
     the tap loop is a plain vectorised multiply-add. Same sums in the same order: the same bits. (With one
@@ -511,7 +536,7 @@ def _filter_forward_shared(flat, nb, actions, z_obs, beliefs, pred, sums):  # pr
         _normalise_step(cur, cells, total, sums[t])
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _filter_backward_shared(grad_beliefs, flat, nb, actions, z_obs, beliefs, pred, sums, grad_flat, grad_z,
                             grad_b0):  # pragma: no cover - compiled
     """``filter_backward`` with one class. A lane's table column is its action at every cell, so its table gradient
@@ -549,7 +574,7 @@ def _filter_backward_shared(grad_beliefs, flat, nb, actions, z_obs, beliefs, pre
             grad_b0[p, b] = carried[p, b]
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def filter_forward(flat, num_actions, classes, nb, actions, z_obs, beliefs, exact, pred, sums):  # pragma: no cover
     """T belief updates: b_t = normalise(f_T^F(b_{t-1})[a_t] * Z_t) with normalise(w) = w / (sum(w) + 1e-8).
 
@@ -585,7 +610,7 @@ def filter_forward(flat, num_actions, classes, nb, actions, z_obs, beliefs, exac
         _normalise_step(cur, cells, total, sums[t])
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def filter_backward(grad_beliefs, flat, num_actions, classes, nb, actions, z_obs, beliefs, exact, pred, sums,
                     grad_flat, grad_z, grad_b0):  # pragma: no cover
     """Backward of ``filter_forward``: grad_beliefs (T, P, B) = dL/db_1..b_T -> grad_flat (9, C*A) (added to,
@@ -637,7 +662,7 @@ def filter_backward(grad_beliefs, flat, num_actions, classes, nb, actions, z_obs
 # -- TransNet's state classes ---------------------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def class_map(image, max_feature):  # pragma: no cover - compiled
     """``transition.class_map`` in one pass: image (B, H, W) float -> (ok, classes (B, H, W) int64). ok is False
     when a value is not an integer in [0, max_feature] (the caller then raises with the tensor path's message)."""
@@ -662,7 +687,7 @@ def class_map(image, max_feature):  # pragma: no cover - compiled
 # -- distinct input patches ------------------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def distinct_patch_rows(x):  # pragma: no cover - compiled
     """x (B, C, H, W) -> (ok, patches (U, C*9), inverse (B, H*W)) as ``patches.distinct_patches``: the
     distinct zero-padded 3x3 patches, sorted by their key (digits in base max+1, column c*9 + n the
@@ -741,7 +766,7 @@ def distinct_patch_rows(x):  # pragma: no cover - compiled
 # -- gathering patch results back to the cells ----------------------------------------------------
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def gather_columns(src, index, out):  # pragma: no cover - compiled
     """out[r, x] = src[r, index[x]]: src (R, U), index (X,) int64 in [0, U), out (R, X)."""
     for r in range(src.shape[0]):
@@ -750,7 +775,7 @@ def gather_columns(src, index, out):  # pragma: no cover - compiled
             o[x] = s[index[x]]
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def scatter_add_columns(grad, index, out):  # pragma: no cover - compiled
     """out[r, index[x]] += grad[r, x], x ascending (the order of ``index_add_`` on one thread, so the same bits):
     grad (R, X), index (X,), out (R, U) (added to, pass zeros)."""
@@ -763,7 +788,7 @@ def scatter_add_columns(grad, index, out):  # pragma: no cover - compiled
 # -- observation weighting and policy contraction (the rest of a training step's forward, cell-major) ------
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def weigh_observations(w, z, out):  # pragma: no cover - compiled
     """out (T, P, B) = Z_t(p) = sum_o w[t, o] * z[o, p]: w (T, O, B) = f_O(o_t), z (O, P, B) = f_Z."""
     steps, num_obs, batch = w.shape
@@ -779,7 +804,7 @@ def weigh_observations(w, z, out):  # pragma: no cover - compiled
                     o_row[b] += w_row[b] * z_row[b]
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def weigh_observations_backward(grad_out, w, z, grad_w, grad_z):  # pragma: no cover - compiled
     """Backward of ``weigh_observations``: grad_out (T, P, B) -> grad_w (T, O, B), grad_z (O, P, B) (written)."""
     steps, num_obs, batch = w.shape
@@ -799,7 +824,7 @@ def weigh_observations_backward(grad_out, w, z, grad_w, grad_z):  # pragma: no c
                     gw_row[b] += z_row[b] * g_row[b]
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def policy_forward(q, beliefs, out):  # pragma: no cover - compiled
     """out (T, A, B) = sum_p Q_K(a, p) b_t(p): q (A, P, B), beliefs (T+1, P+1, B) as ``filter_forward`` wrote them
     (b_t in row t)."""
@@ -817,7 +842,7 @@ def policy_forward(q, beliefs, out):  # pragma: no cover - compiled
                     o_row[b] += q_row[b] * b_row[b]
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def policy_backward(grad_out, q, beliefs, grad_beliefs, grad_q):  # pragma: no cover - compiled
     """Backward of ``policy_forward``: grad_out (T, A, B) -> grad_beliefs (T, P, B), grad_q (A, P, B) (written)."""
     num_actions, cells, batch = q.shape
