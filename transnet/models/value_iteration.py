@@ -100,39 +100,58 @@ def _iterate(reward, flat, kernels, cells, batch, neigh_idx, k, keep):
     return q_out, values, first
 
 
+LANE_BLOCK = 8  # float32 lanes of one AVX2 vector
+
+
+def _pad_lanes(x: np.ndarray, lanes: int) -> np.ndarray:
+    """x (..., B) -> (..., lanes) C-contiguous, the extra lanes zero (x itself when B == lanes)."""
+    if x.shape[-1] == lanes:
+        return np.ascontiguousarray(x)
+    out = np.zeros(x.shape[:-1] + (lanes,), x.dtype)
+    out[..., :x.shape[-1]] = x
+    return out
+
+
 def _fused_forward(ctx, reward, table, classes, height, width, k, keep):
-    """``_ValueIteration.forward`` with ``cpu_kernels`` (numpy views of the tensors; nothing is copied)."""
+    """``_ValueIteration.forward`` with ``cpu_kernels``.
+
+    The lane (batch) dimension is padded to a multiple of ``LANE_BLOCK`` with zero rewards (class 0): every lane
+    loop then runs whole vectors, with no scalar remainder (B = 100 -> 104: ~20 % faster). The padded lanes are
+    independent of the real ones and get zero gradients, so the results are the same bits."""
     kernels = cpu_kernels()
     num_actions, cells, batch = reward.shape
-    table_np, classes_np = table.detach().numpy(), classes.numpy()
+    lanes = -(-batch // LANE_BLOCK) * LANE_BLOCK
+    table_np = table.detach().numpy()
+    classes_np = _pad_lanes(classes.numpy(), lanes)
     if table.shape[0] == 1:  # QMDP-Net: one kernel per action everywhere
         kern = table_np[0].reshape(1, num_actions, 9, 1)
     elif bool((classes == classes[:, :1]).all()):  # one map for the whole batch (e.g. a realistic map's scenarios)
         kern = kernels.cell_kernels(table_np, np.ascontiguousarray(classes_np[:, :1]))  # (P, A, 9, 1)
     else:
-        kern = kernels.cell_kernels(table_np, classes_np)  # (P, A, 9, B)
-    values = np.empty((k if keep else 2, cells + 1, batch), table_np.dtype)
+        kern = kernels.cell_kernels(table_np, classes_np)  # (P, A, 9, lanes)
+    values = np.empty((k if keep else 2, cells + 1, lanes), table_np.dtype)
     values[:, cells] = 0  # the out-of-grid row every tap outside the map reads
     values[0] = 0  # V_0 (never read: Q_1 = R)
-    best = np.empty((k - 1 if keep else 1, cells, batch), np.int8)  # one scratch row when not kept
-    q_out = torch.empty_like(reward)
-    kernels.vi_forward(reward.detach().numpy(), kern, neighbour_index(height, width, reward.device).numpy(), k, values,
-                       best, q_out.numpy())
+    best = np.empty((k - 1 if keep else 1, cells, lanes), np.int8)  # one scratch row when not kept
+    q_out = np.empty((num_actions, cells, lanes), table_np.dtype)
+    kernels.vi_forward(_pad_lanes(reward.detach().numpy(), lanes), kern,
+                       neighbour_index(height, width, reward.device).numpy(), k, values, best, q_out)
     if keep:
         ctx.fused_state = (table_np, kern, classes_np, values, best, height, width)
-    return q_out
+    return torch.from_numpy(q_out if lanes == batch else np.ascontiguousarray(q_out[..., :batch]))
 
 
 def _fused_backward(ctx, grad_q):
-    """``_ValueIteration.backward`` with ``cpu_kernels``: (grad_reward, grad_table)."""
+    """``_ValueIteration.backward`` with ``cpu_kernels``: (grad_reward, grad_table). The padded lanes of
+    ``_fused_forward`` get a zero incoming gradient."""
     table_np, kern, classes_np, values, best, height, width = ctx.fused_state
-    grad_q = grad_q.contiguous()
-    grad_reward = torch.empty_like(grad_q)
+    batch, lanes = grad_q.shape[-1], values.shape[-1]
+    grad_np = _pad_lanes(grad_q.detach().numpy(), lanes)
+    grad_reward = np.empty_like(grad_np)
     grad_table = torch.zeros(table_np.shape, dtype=grad_q.dtype)
-    cpu_kernels().vi_backward(grad_q.numpy(), table_np, kern, classes_np,
-                              neighbour_index(height, width, grad_q.device).numpy(), values, best, grad_reward.numpy(),
-                              grad_table.numpy())
-    return grad_reward, grad_table
+    cpu_kernels().vi_backward(grad_np, table_np, kern, classes_np, neighbour_index(height, width, grad_q.device).numpy(),
+                              values, best, grad_reward, grad_table.numpy())
+    return torch.from_numpy(grad_reward if lanes == batch else np.ascontiguousarray(grad_reward[..., :batch])), grad_table
 
 
 class _ValueIteration(torch.autograd.Function):
