@@ -30,7 +30,7 @@ import torch
 from torch import nn
 
 from transnet.errors import TransnetError
-from transnet.models.backend import use_fused
+from transnet.models.backend import cpu_kernels, use_fused
 from transnet.models.belief_filter import filter_and_act, filter_beliefs
 from transnet.models.config import ModelConfig
 from transnet.models.patches import distinct_patches, gather_columns
@@ -140,6 +140,68 @@ class ObservationWeights(nn.Module):
         return torch.softmax(self.fc1(torch.tanh(self.fc0(bits))), dim=-1)
 
 
+class _PatchModels(torch.autograd.Function):
+    """f_R and f_Z on the distinct patches, gathered to every cell in value iteration's cell-major layout, with a
+    hand-written backward (CPU, ``network.forward``). The same maths as ``RewardModel``/``ObservationModel`` +
+    ``patches.gather_columns``, to rounding; one autograd node instead of ~15, and the two gathers' backward
+    scatter-adds in one pass each (~0.7 ms of a ~9 ms QMDP-Net training step)."""
+
+    @staticmethod
+    def forward(ctx, patches, inverse_cm, cells, r_w0, r_b0, r_w1, r_b1, z_w0, z_b0, z_w1, z_b1):
+        # patches (U, (ch+1)*9); inverse_cm (P*B,) long, cell-major; conv weights as the modules hold them
+        # -> reward (A, P, B), z (O, P, B)
+        kernels = cpu_kernels()
+        z_cols = patches[:, :z_w0[0].numel()]  # f_Z sees the image channels only
+        w0, w1 = r_w0.view(r_w0.shape[0], -1), r_w1.view(r_w1.shape[0], -1)  # (hidden, (ch+1)*9), (A, hidden)
+        hidden = torch.addmm(r_b0, patches, w0.t()).relu_()  # (U, hidden)
+        r_rows = torch.addmm(r_b1, hidden, w1.t())  # (U, A)
+        zw0, zw1 = z_w0.view(z_w0.shape[0], -1), z_w1.view(z_w1.shape[0], -1)  # (hidden, ch*9), (O, hidden)
+        zw = zw1 @ zw0  # composed (O, ch*9), see the module doc
+        sig = torch.sigmoid(torch.addmm(torch.addmv(z_b1, zw1, z_b0), z_cols, zw.t()))  # (U, O)
+        total = sig.sum(dim=1, keepdim=True) + 1e-8
+        z_rows = sig / total
+        index = inverse_cm.numpy()
+        reward = r_rows.new_empty(r_rows.shape[1], index.shape[0])
+        z = r_rows.new_empty(z_rows.shape[1], index.shape[0])
+        kernels.gather_columns(r_rows.t().contiguous().numpy(), index, reward.numpy())
+        kernels.gather_columns(z_rows.t().contiguous().numpy(), index, z.numpy())
+        ctx.save_for_backward(patches, inverse_cm, hidden, sig, total, z_rows, r_w0, r_w1, z_w0, z_b0, z_w1)
+        batch = index.shape[0] // cells
+        return reward.view(-1, cells, batch), z.view(-1, cells, batch)
+
+    @staticmethod
+    def backward(ctx, grad_reward, grad_z):
+        patches, inverse_cm, hidden, sig, total, z_rows, r_w0, r_w1, z_w0, z_b0, z_w1 = ctx.saved_tensors
+        kernels = cpu_kernels()
+        index = inverse_cm.numpy()
+        units = patches.shape[0]
+        g_r = grad_reward.new_zeros(grad_reward.shape[0], units)  # (A, U): sum over the cells of each patch
+        g_z = grad_z.new_zeros(grad_z.shape[0], units)  # (O, U)
+        kernels.scatter_add_columns(grad_reward.reshape(grad_reward.shape[0], -1).contiguous().numpy(), index,
+                                    g_r.numpy())
+        kernels.scatter_add_columns(grad_z.reshape(grad_z.shape[0], -1).contiguous().numpy(), index, g_z.numpy())
+        # f_R: r = W1 relu(W0 x + b0) + b1
+        w1 = r_w1.view(r_w1.shape[0], -1)
+        grad_r_b1 = g_r.sum(dim=1)
+        grad_r_w1 = g_r @ hidden  # (A, hidden)
+        g_h = (g_r.t() @ w1).mul_(hidden > 0)  # (U, hidden)
+        grad_r_b0 = g_h.sum(dim=0)
+        grad_r_w0 = g_h.t() @ patches  # (hidden, (ch+1)*9)
+        # f_Z: z = s / (sum_o s + 1e-8), s = sigmoid(Wz x + bz), Wz = W1 W0, bz = W1 b0 + b1
+        g_zt = g_z.t()  # (U, O)
+        g_s = (g_zt - (g_zt * z_rows).sum(dim=1, keepdim=True)) / total
+        g_pre = g_s * sig * (1 - sig)  # (U, O)
+        grad_bz = g_pre.sum(dim=0)  # (O,)
+        z_cols = patches[:, :z_w0[0].numel()]
+        grad_wz = g_pre.t() @ z_cols  # (O, ch*9)
+        zw0, zw1 = z_w0.view(z_w0.shape[0], -1), z_w1.view(z_w1.shape[0], -1)
+        grad_z_w1 = torch.addr(grad_wz @ zw0.t(), grad_bz, z_b0)  # (O, hidden)
+        grad_z_w0 = zw1.t() @ grad_wz  # (hidden, ch*9)
+        grad_z_b0 = zw1.t() @ grad_bz
+        return (None, None, None, grad_r_w0.view_as(r_w0), grad_r_b0, grad_r_w1.view_as(r_w1), grad_r_b1,
+                grad_z_w0.view_as(z_w0), grad_z_b0, grad_z_w1.view_as(z_w1), grad_bz)
+
+
 class PlannerFilterNet(nn.Module):
     """QMDP-Net (``cfg.kind == "qmdpnet"``), TransNet (``"transnet"``) or TransNet with a learned classifier
     (``"transnet_learned"``); see the module docstring."""
@@ -195,17 +257,21 @@ class PlannerFilterNet(nn.Module):
         x = torch.cat([self._image_channels(image), goal.unsqueeze(1)], dim=1)  # (B, ch+1, H, W)
         # f_R and f_Z are per-patch functions: run them once per distinct [image, goal] patch (exact)
         patches, inverse = distinct_patches(x)  # (U, (ch+1)*9), (B, P) row of each cell's patch
-        r_rows = self.f_r(patches)  # (U, A)
-        z_rows = self.f_z(patches[:, :9 * self.cfg.image_channels])  # (U, O)
         cells = height * width
         # value iteration works cell-major (A, P, B); gather R straight into that layout
         inverse_cm = inverse.t().reshape(-1)
-        reward = gather_columns(r_rows.t(), inverse_cm).view(-1, cells, batch)
+        if z_cell_major:  # ``forward`` on CPU: f_R, f_Z and both gathers in one Function
+            f_r, f_z = self.f_r, self.f_z
+            reward, z = _PatchModels.apply(patches, inverse_cm.contiguous(), cells, f_r.conv0.weight, f_r.conv0.bias,
+                                           f_r.conv1.weight, f_r.conv1.bias, f_z.conv0.weight, f_z.conv0.bias,
+                                           f_z.conv1.weight, f_z.conv1.bias)
+        else:
+            r_rows = self.f_r(patches)  # (U, A)
+            z_rows = self.f_z(patches[:, :9 * self.cfg.image_channels])  # (U, O)
+            reward = gather_columns(r_rows.t(), inverse_cm).view(-1, cells, batch)
         classes, planner_table, filter_table = self.transition.kernels(image)  # (B, H, W), (C, A, 9), (C, A, 9)
         q = value_iteration_cell_major(reward, planner_table, classes.view(batch, cells).t(), height, width, k)
-        if z_cell_major:  # for ``filter_and_act``
-            z = gather_columns(z_rows.t(), inverse_cm).view(-1, cells, batch)
-        else:
+        if not z_cell_major:  # (with it, z (O, P, B) came from ``_PatchModels``, for ``filter_and_act``)
             # Z gathered channel-first, (O, B*P), and viewed as (B, O, H, W): the observation weighting is then the
             # fast bmm shape (1, O) @ (O, P) per episode ((P, O) @ (O, 1) is ~6x slower), with no transposing copy
             z = gather_columns(z_rows.t(), inverse.view(-1)).view(-1, batch, height, width).transpose(0, 1)
