@@ -120,10 +120,15 @@ class ObservationModel(nn.Module):
         self.conv0 = nn.Conv2d(in_channels, hidden, 3, padding=1)
         self.conv1 = nn.Conv2d(hidden, num_obs, 1)
 
+    @staticmethod
+    def compose(w0: torch.Tensor, b0: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor):
+        """The two convolutions as one (see the module doc): conv weights and biases as the layers hold them ->
+        (weight (O, in*9) = W1 W0, bias (O,) = W1 b0 + b1)."""
+        w1 = w1.view(w1.shape[0], -1)  # (O, hidden)
+        return w1 @ w0.view(w0.shape[0], -1), torch.addmv(b1, w1, b0)
+
     def forward(self, cols: torch.Tensor) -> torch.Tensor:
-        w1 = self.conv1.weight.view(self.conv1.out_channels, -1)  # (O, hidden)
-        weight = w1 @ self.conv0.weight.view(self.conv0.out_channels, -1)  # composed (O, in*9), see module doc
-        bias = torch.addmv(self.conv1.bias, w1, self.conv0.bias)
+        weight, bias = self.compose(self.conv0.weight, self.conv0.bias, self.conv1.weight, self.conv1.bias)
         z = torch.sigmoid(torch.addmm(bias, cols, weight.t()))  # (N, O)
         return z / (z.sum(dim=1, keepdim=True) + 1e-8)
 
@@ -143,8 +148,8 @@ class ObservationWeights(nn.Module):
 class _PatchModels(torch.autograd.Function):
     """f_R and f_Z on the distinct patches, gathered to every cell in value iteration's cell-major layout, with a
     hand-written backward (CPU, ``network.forward``). The same maths as ``RewardModel``/``ObservationModel`` +
-    ``patches.gather_columns``, to rounding; one autograd node instead of ~15, and the two gathers' backward
-    scatter-adds in one pass each (~0.7 ms of a ~9 ms QMDP-Net training step)."""
+    ``patches.gather_columns``, to rounding; one autograd node instead of ~15 (forward + backward 2.4-2.5 ->
+    2.2-2.3 ms at U = 1,016 patches, of a ~9 ms QMDP-Net training step)."""
 
     @staticmethod
     def forward(ctx, patches, inverse_cm, cells, r_w0, r_b0, r_w1, r_b1, z_w0, z_b0, z_w1, z_b1):
@@ -155,9 +160,8 @@ class _PatchModels(torch.autograd.Function):
         w0, w1 = r_w0.view(r_w0.shape[0], -1), r_w1.view(r_w1.shape[0], -1)  # (hidden, (ch+1)*9), (A, hidden)
         hidden = torch.addmm(r_b0, patches, w0.t()).relu_()  # (U, hidden)
         r_rows = torch.addmm(r_b1, hidden, w1.t())  # (U, A)
-        zw0, zw1 = z_w0.view(z_w0.shape[0], -1), z_w1.view(z_w1.shape[0], -1)  # (hidden, ch*9), (O, hidden)
-        zw = zw1 @ zw0  # composed (O, ch*9), see the module doc
-        sig = torch.sigmoid(torch.addmm(torch.addmv(z_b1, zw1, z_b0), z_cols, zw.t()))  # (U, O)
+        zw, zb = ObservationModel.compose(z_w0, z_b0, z_w1, z_b1)  # (O, ch*9), (O,)
+        sig = torch.sigmoid(torch.addmm(zb, z_cols, zw.t()))  # (U, O)
         total = sig.sum(dim=1, keepdim=True) + 1e-8
         z_rows = sig / total
         index = inverse_cm.numpy()
@@ -260,7 +264,7 @@ class PlannerFilterNet(nn.Module):
         cells = height * width
         # value iteration works cell-major (A, P, B); gather R straight into that layout
         inverse_cm = inverse.t().reshape(-1)
-        if z_cell_major:  # ``forward`` on CPU: f_R, f_Z and both gathers in one Function
+        if z_cell_major:  # ``forward`` on CPU, for ``filter_and_act``: f_R, f_Z and both gathers in one Function
             f_r, f_z = self.f_r, self.f_z
             reward, z = _PatchModels.apply(patches, inverse_cm.contiguous(), cells, f_r.conv0.weight, f_r.conv0.bias,
                                            f_r.conv1.weight, f_r.conv1.bias, f_z.conv0.weight, f_z.conv0.bias,
@@ -269,12 +273,11 @@ class PlannerFilterNet(nn.Module):
             r_rows = self.f_r(patches)  # (U, A)
             z_rows = self.f_z(patches[:, :9 * self.cfg.image_channels])  # (U, O)
             reward = gather_columns(r_rows.t(), inverse_cm).view(-1, cells, batch)
-        classes, planner_table, filter_table = self.transition.kernels(image)  # (B, H, W), (C, A, 9), (C, A, 9)
-        q = value_iteration_cell_major(reward, planner_table, classes.view(batch, cells).t(), height, width, k)
-        if not z_cell_major:  # (with it, z (O, P, B) came from ``_PatchModels``, for ``filter_and_act``)
             # Z gathered channel-first, (O, B*P), and viewed as (B, O, H, W): the observation weighting is then the
             # fast bmm shape (1, O) @ (O, P) per episode ((P, O) @ (O, 1) is ~6x slower), with no transposing copy
             z = gather_columns(z_rows.t(), inverse.view(-1)).view(-1, batch, height, width).transpose(0, 1)
+        classes, planner_table, filter_table = self.transition.kernels(image)  # (B, H, W), (C, A, 9), (C, A, 9)
+        q = value_iteration_cell_major(reward, planner_table, classes.view(batch, cells).t(), height, width, k)
         return q, z, classes, filter_table
 
     # -- filtering and acting ---------------------------------------------------------------------
