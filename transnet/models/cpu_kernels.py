@@ -22,10 +22,13 @@ In value iteration TransNet's per-cell kernels are materialised (``cell_kernels`
 (P, A, 9, 1) when the whole batch has one map) and streamed in cell order, since each is used K times:
 gathering a lane's kernel from the small table inside the loop is ~3x slower. With A = 5 (both networks)
 one pass over a cell's lanes computes all five actions from the same nine loaded neighbour values and
-keeps the max and first argmax in registers (``_cell5_*``, one small function per loop so that each
-lane loop sees plain contiguous rows and vectorises); other A take a pass per action, then the max. The filter uses each weight once, so it
-gathers them from the table instead (materialising them only adds memory traffic, ~90 MB a step on the
-Hospital map).
+keeps the max and first argmax in registers (``_vi5_*``); other A take a pass per action, then the max.
+Hot loops index their arrays in full with each cell's rows hoisted, inside one kernel call per iteration
+(or filter step) whose arrays are arguments: a helper call per cell with row views cost ~500 cycles per
+cell in view set-up and reference counting, and lane loops over local arrays (not ``noalias``) carried
+run-time overlap tests, each about as much as the arithmetic of 100 lanes. The filter uses each weight
+once, so it gathers them from the table instead (materialising them only adds memory traffic, ~90 MB a
+step on the Hospital map).
 
 Determinism: sequential loops compiled without fast-math, so the same inputs give the same bits on a
 given machine. Sums run in a fixed order, not the tensor path's (GEMMs, pairwise sums): the two agree to
@@ -84,179 +87,174 @@ def cell_kernels(table, classes):  # pragma: no cover - compiled
 @kernel
 def _vi_forward5(reward, kern, nb, k, values, best, q_out):  # pragma: no cover - compiled
     """``vi_forward`` for A = 5 (both networks): per cell one pass over the lanes computes the 5 actions' Q
-    from the same 9 neighbour values and keeps their max and first argmax (``_cell5_*``), instead of a pass
+    from the same 9 neighbour values and keeps their max and first argmax in registers, instead of a pass
     per action and a pass for the max. Same sums in the same order as ``_vi_forward_any``, so the same bits.
-    ``best`` needs at least one row (a scratch row when not kept)."""
-    cells = reward.shape[1]
+    ``best`` needs at least one row (a scratch row when not kept).
+
+    One kernel call per iteration (``_vi5_*``), which indexes its arrays in full with each cell's rows hoisted:
+    the earlier helper call per cell, with a row view per neighbour, cost ~500 cycles per cell and iteration
+    in view set-up and reference counting, about as much as the arithmetic of 100 lanes; and as arguments of
+    their own call the iteration's source and destination rows are ``noalias``, so the lane loops need no
+    run-time overlap tests.
+    """
+    cells, batch = reward.shape[1], reward.shape[2]
     nvals, nbest = values.shape[0], best.shape[0]
-    per_lane, per_cell = kern.shape[3] > 1, kern.shape[0] > 1
+    per_lane = kern.shape[3] > 1
     nbt = np.ascontiguousarray(nb.T)  # (P, 9)
-    for p in range(cells):  # V_0 = 0: Q_1 = R
-        if k == 1:
-            q_out[:, p] = reward[:, p]
-        else:
-            _cell5_first(reward, p, values[1 % nvals, p], best[0, p])
+    if k == 1:
+        for a in range(5):
+            for p in range(cells):
+                for b in range(batch):
+                    q_out[a, p, b] = reward[a, p, b]
+        return
+    _vi5_first(reward, values[1 % nvals], best[0])  # V_0 = 0: Q_1 = R
     for it in range(2, k + 1):
         src = values[(it - 1) % nvals]
-        last = it == k
-        for p in range(cells):
+        if it == k:
             if per_lane:
-                if last:
-                    _cell5_lane_q(src, nbt[p], reward, p, kern[p], q_out)
-                else:
-                    _cell5_lane_max(src, nbt[p], reward, p, kern[p], values[it % nvals, p], best[(it - 1) % nbest, p])
+                _vi5_lane_q(src, nbt, reward, kern, q_out)
             else:
-                kc = kern[p if per_cell else 0, :, :, 0]
-                if last:
-                    _cell5_shared_q(src, nbt[p], reward, p, kc, q_out)
-                else:
-                    _cell5_shared_max(src, nbt[p], reward, p, kc, values[it % nvals, p], best[(it - 1) % nbest, p])
+                _vi5_shared_q(src, nbt, reward, kern, q_out)
+        elif per_lane:
+            _vi5_lane_max(src, nbt, reward, kern, values[it % nvals], best[(it - 1) % nbest])
+        else:
+            _vi5_shared_max(src, nbt, reward, kern, values[it % nvals], best[(it - 1) % nbest])
 
 
 @kernel
-def _cell5_first(reward, p, dst, arg):  # pragma: no cover - compiled
-    """V_1 = max_a R and its first argmax for one cell."""
-    r0, r1, r2, r3, r4 = reward[0, p], reward[1, p], reward[2, p], reward[3, p], reward[4, p]
-    for b in range(reward.shape[2]):
-        q0, q1, q2, q3, q4 = r0[b], r1[b], r2[b], r3[b], r4[b]
-        m, i = q0, np.int8(0)
-        t = (q1 > m) | (q1 != q1)
-        m = q1 if t else m
-        i = np.int8(1) if t else i
-        t = (q2 > m) | (q2 != q2)
-        m = q2 if t else m
-        i = np.int8(2) if t else i
-        t = (q3 > m) | (q3 != q3)
-        m = q3 if t else m
-        i = np.int8(3) if t else i
-        t = (q4 > m) | (q4 != q4)
-        m = q4 if t else m
-        i = np.int8(4) if t else i
-        dst[b] = m
-        arg[b] = i
+def _vi5_first(reward, dst, arg):  # pragma: no cover - compiled
+    """V_1 = max_a R and its first argmax (dst (P+1, B), arg (P, B))."""
+    cells, batch = reward.shape[1], reward.shape[2]
+    for p in range(cells):
+        for b in range(batch):
+            q0, q1, q2, q3, q4 = reward[0, p, b], reward[1, p, b], reward[2, p, b], reward[3, p, b], reward[4, p, b]
+            m, i = q0, np.int8(0)
+            t = (q1 > m) | (q1 != q1)  # strictly greater keeps the first maximum; NaN wins
+            m = q1 if t else m
+            i = np.int8(1) if t else i
+            t = (q2 > m) | (q2 != q2)
+            m = q2 if t else m
+            i = np.int8(2) if t else i
+            t = (q3 > m) | (q3 != q3)
+            m = q3 if t else m
+            i = np.int8(3) if t else i
+            t = (q4 > m) | (q4 != q4)
+            m = q4 if t else m
+            i = np.int8(4) if t else i
+            dst[p, b] = m
+            arg[p, b] = i
 
 
 @kernel
-def _cell5_shared_max(src, nbp, reward, p, kc, dst, arg):  # pragma: no cover - compiled
-    """V and the first maximal action of one cell, kernels shared by the lanes (kc (A, 9))."""
-    s0, s1, s2, s3, s4, s5, s6, s7, s8 = (src[nbp[0]], src[nbp[1]], src[nbp[2]], src[nbp[3]], src[nbp[4]], src[nbp[5]],
-                                          src[nbp[6]], src[nbp[7]], src[nbp[8]])
-    r0, r1, r2, r3, r4 = reward[0, p], reward[1, p], reward[2, p], reward[3, p], reward[4, p]
-    k00, k01, k02, k03, k04, k05, k06, k07, k08 = (kc[0, 0], kc[0, 1], kc[0, 2], kc[0, 3], kc[0, 4], kc[0, 5], kc[0, 6],
-                                                    kc[0, 7], kc[0, 8])
-    k10, k11, k12, k13, k14, k15, k16, k17, k18 = (kc[1, 0], kc[1, 1], kc[1, 2], kc[1, 3], kc[1, 4], kc[1, 5], kc[1, 6],
-                                                    kc[1, 7], kc[1, 8])
-    k20, k21, k22, k23, k24, k25, k26, k27, k28 = (kc[2, 0], kc[2, 1], kc[2, 2], kc[2, 3], kc[2, 4], kc[2, 5], kc[2, 6],
-                                                    kc[2, 7], kc[2, 8])
-    k30, k31, k32, k33, k34, k35, k36, k37, k38 = (kc[3, 0], kc[3, 1], kc[3, 2], kc[3, 3], kc[3, 4], kc[3, 5], kc[3, 6],
-                                                    kc[3, 7], kc[3, 8])
-    k40, k41, k42, k43, k44, k45, k46, k47, k48 = (kc[4, 0], kc[4, 1], kc[4, 2], kc[4, 3], kc[4, 4], kc[4, 5], kc[4, 6],
-                                                    kc[4, 7], kc[4, 8])
-    for b in range(src.shape[1]):
-        x0, x1, x2, x3, x4, x5, x6, x7, x8 = s0[b], s1[b], s2[b], s3[b], s4[b], s5[b], s6[b], s7[b], s8[b]
-        q0 = r0[b] + k00 * x0 + k01 * x1 + k02 * x2 + k03 * x3 + k04 * x4 + k05 * x5 + k06 * x6 + k07 * x7 + k08 * x8
-        q1 = r1[b] + k10 * x0 + k11 * x1 + k12 * x2 + k13 * x3 + k14 * x4 + k15 * x5 + k16 * x6 + k17 * x7 + k18 * x8
-        q2 = r2[b] + k20 * x0 + k21 * x1 + k22 * x2 + k23 * x3 + k24 * x4 + k25 * x5 + k26 * x6 + k27 * x7 + k28 * x8
-        q3 = r3[b] + k30 * x0 + k31 * x1 + k32 * x2 + k33 * x3 + k34 * x4 + k35 * x5 + k36 * x6 + k37 * x7 + k38 * x8
-        q4 = r4[b] + k40 * x0 + k41 * x1 + k42 * x2 + k43 * x3 + k44 * x4 + k45 * x5 + k46 * x6 + k47 * x7 + k48 * x8
-        m, i = q0, np.int8(0)
-        t = (q1 > m) | (q1 != q1)  # strictly greater keeps the first maximum; NaN wins
-        m = q1 if t else m
-        i = np.int8(1) if t else i
-        t = (q2 > m) | (q2 != q2)  # strictly greater keeps the first maximum; NaN wins
-        m = q2 if t else m
-        i = np.int8(2) if t else i
-        t = (q3 > m) | (q3 != q3)  # strictly greater keeps the first maximum; NaN wins
-        m = q3 if t else m
-        i = np.int8(3) if t else i
-        t = (q4 > m) | (q4 != q4)  # strictly greater keeps the first maximum; NaN wins
-        m = q4 if t else m
-        i = np.int8(4) if t else i
-        dst[b] = m
-        arg[b] = i
+def _vi5_shared_max(src, nbt, reward, kern, dst, arg):  # pragma: no cover - compiled
+    """One iteration of ``_vi_forward5`` over all cells: V_it and its first maximal action, kernels shared by the lanes (kern (P or 1, A, 9, 1))."""
+    cells, batch = reward.shape[1], reward.shape[2]
+    per_cell = kern.shape[0] > 1
+    for p in range(cells):
+        n0, n1, n2, n3, n4, n5, n6, n7, n8 = (nbt[p, 0], nbt[p, 1], nbt[p, 2], nbt[p, 3], nbt[p, 4], nbt[p, 5],
+                                              nbt[p, 6], nbt[p, 7], nbt[p, 8])
+        c = p if per_cell else 0
+        k00, k01, k02, k03, k04, k05, k06, k07, k08 = (kern[c, 0, 0, 0], kern[c, 0, 1, 0], kern[c, 0, 2, 0], kern[c, 0, 3, 0], kern[c, 0, 4, 0], kern[c, 0, 5, 0], kern[c, 0, 6, 0], kern[c, 0, 7, 0], kern[c, 0, 8, 0])
+        k10, k11, k12, k13, k14, k15, k16, k17, k18 = (kern[c, 1, 0, 0], kern[c, 1, 1, 0], kern[c, 1, 2, 0], kern[c, 1, 3, 0], kern[c, 1, 4, 0], kern[c, 1, 5, 0], kern[c, 1, 6, 0], kern[c, 1, 7, 0], kern[c, 1, 8, 0])
+        k20, k21, k22, k23, k24, k25, k26, k27, k28 = (kern[c, 2, 0, 0], kern[c, 2, 1, 0], kern[c, 2, 2, 0], kern[c, 2, 3, 0], kern[c, 2, 4, 0], kern[c, 2, 5, 0], kern[c, 2, 6, 0], kern[c, 2, 7, 0], kern[c, 2, 8, 0])
+        k30, k31, k32, k33, k34, k35, k36, k37, k38 = (kern[c, 3, 0, 0], kern[c, 3, 1, 0], kern[c, 3, 2, 0], kern[c, 3, 3, 0], kern[c, 3, 4, 0], kern[c, 3, 5, 0], kern[c, 3, 6, 0], kern[c, 3, 7, 0], kern[c, 3, 8, 0])
+        k40, k41, k42, k43, k44, k45, k46, k47, k48 = (kern[c, 4, 0, 0], kern[c, 4, 1, 0], kern[c, 4, 2, 0], kern[c, 4, 3, 0], kern[c, 4, 4, 0], kern[c, 4, 5, 0], kern[c, 4, 6, 0], kern[c, 4, 7, 0], kern[c, 4, 8, 0])
+        for b in range(batch):
+            x0, x1, x2, x3, x4, x5, x6, x7, x8 = (src[n0, b], src[n1, b], src[n2, b], src[n3, b], src[n4, b], src[n5, b],
+                                                  src[n6, b], src[n7, b], src[n8, b])
+            q0 = reward[0, p, b] + k00 * x0 + k01 * x1 + k02 * x2 + k03 * x3 + k04 * x4 + k05 * x5 + k06 * x6 + k07 * x7 + k08 * x8
+            q1 = reward[1, p, b] + k10 * x0 + k11 * x1 + k12 * x2 + k13 * x3 + k14 * x4 + k15 * x5 + k16 * x6 + k17 * x7 + k18 * x8
+            q2 = reward[2, p, b] + k20 * x0 + k21 * x1 + k22 * x2 + k23 * x3 + k24 * x4 + k25 * x5 + k26 * x6 + k27 * x7 + k28 * x8
+            q3 = reward[3, p, b] + k30 * x0 + k31 * x1 + k32 * x2 + k33 * x3 + k34 * x4 + k35 * x5 + k36 * x6 + k37 * x7 + k38 * x8
+            q4 = reward[4, p, b] + k40 * x0 + k41 * x1 + k42 * x2 + k43 * x3 + k44 * x4 + k45 * x5 + k46 * x6 + k47 * x7 + k48 * x8
+            m, i = q0, np.int8(0)
+            t = (q1 > m) | (q1 != q1)  # strictly greater keeps the first maximum; NaN wins
+            m = q1 if t else m
+            i = np.int8(1) if t else i
+            t = (q2 > m) | (q2 != q2)
+            m = q2 if t else m
+            i = np.int8(2) if t else i
+            t = (q3 > m) | (q3 != q3)
+            m = q3 if t else m
+            i = np.int8(3) if t else i
+            t = (q4 > m) | (q4 != q4)
+            m = q4 if t else m
+            i = np.int8(4) if t else i
+            dst[p, b] = m
+            arg[p, b] = i
 
 
 @kernel
-def _cell5_shared_q(src, nbp, reward, p, kc, q_out):  # pragma: no cover - compiled
-    """Q_K of one cell, kernels shared by the lanes (kc (A, 9))."""
-    s0, s1, s2, s3, s4, s5, s6, s7, s8 = (src[nbp[0]], src[nbp[1]], src[nbp[2]], src[nbp[3]], src[nbp[4]], src[nbp[5]],
-                                          src[nbp[6]], src[nbp[7]], src[nbp[8]])
-    r0, r1, r2, r3, r4 = reward[0, p], reward[1, p], reward[2, p], reward[3, p], reward[4, p]
-    k00, k01, k02, k03, k04, k05, k06, k07, k08 = (kc[0, 0], kc[0, 1], kc[0, 2], kc[0, 3], kc[0, 4], kc[0, 5], kc[0, 6],
-                                                    kc[0, 7], kc[0, 8])
-    k10, k11, k12, k13, k14, k15, k16, k17, k18 = (kc[1, 0], kc[1, 1], kc[1, 2], kc[1, 3], kc[1, 4], kc[1, 5], kc[1, 6],
-                                                    kc[1, 7], kc[1, 8])
-    k20, k21, k22, k23, k24, k25, k26, k27, k28 = (kc[2, 0], kc[2, 1], kc[2, 2], kc[2, 3], kc[2, 4], kc[2, 5], kc[2, 6],
-                                                    kc[2, 7], kc[2, 8])
-    k30, k31, k32, k33, k34, k35, k36, k37, k38 = (kc[3, 0], kc[3, 1], kc[3, 2], kc[3, 3], kc[3, 4], kc[3, 5], kc[3, 6],
-                                                    kc[3, 7], kc[3, 8])
-    k40, k41, k42, k43, k44, k45, k46, k47, k48 = (kc[4, 0], kc[4, 1], kc[4, 2], kc[4, 3], kc[4, 4], kc[4, 5], kc[4, 6],
-                                                    kc[4, 7], kc[4, 8])
-    o0, o1, o2, o3, o4 = q_out[0, p], q_out[1, p], q_out[2, p], q_out[3, p], q_out[4, p]
-    for b in range(src.shape[1]):
-        x0, x1, x2, x3, x4, x5, x6, x7, x8 = s0[b], s1[b], s2[b], s3[b], s4[b], s5[b], s6[b], s7[b], s8[b]
-        q0 = r0[b] + k00 * x0 + k01 * x1 + k02 * x2 + k03 * x3 + k04 * x4 + k05 * x5 + k06 * x6 + k07 * x7 + k08 * x8
-        q1 = r1[b] + k10 * x0 + k11 * x1 + k12 * x2 + k13 * x3 + k14 * x4 + k15 * x5 + k16 * x6 + k17 * x7 + k18 * x8
-        q2 = r2[b] + k20 * x0 + k21 * x1 + k22 * x2 + k23 * x3 + k24 * x4 + k25 * x5 + k26 * x6 + k27 * x7 + k28 * x8
-        q3 = r3[b] + k30 * x0 + k31 * x1 + k32 * x2 + k33 * x3 + k34 * x4 + k35 * x5 + k36 * x6 + k37 * x7 + k38 * x8
-        q4 = r4[b] + k40 * x0 + k41 * x1 + k42 * x2 + k43 * x3 + k44 * x4 + k45 * x5 + k46 * x6 + k47 * x7 + k48 * x8
-        o0[b] = q0
-        o1[b] = q1
-        o2[b] = q2
-        o3[b] = q3
-        o4[b] = q4
+def _vi5_shared_q(src, nbt, reward, kern, q_out):  # pragma: no cover - compiled
+    """One iteration of ``_vi_forward5`` over all cells: Q_K, kernels shared by the lanes (kern (P or 1, A, 9, 1))."""
+    cells, batch = reward.shape[1], reward.shape[2]
+    per_cell = kern.shape[0] > 1
+    for p in range(cells):
+        n0, n1, n2, n3, n4, n5, n6, n7, n8 = (nbt[p, 0], nbt[p, 1], nbt[p, 2], nbt[p, 3], nbt[p, 4], nbt[p, 5],
+                                              nbt[p, 6], nbt[p, 7], nbt[p, 8])
+        c = p if per_cell else 0
+        k00, k01, k02, k03, k04, k05, k06, k07, k08 = (kern[c, 0, 0, 0], kern[c, 0, 1, 0], kern[c, 0, 2, 0], kern[c, 0, 3, 0], kern[c, 0, 4, 0], kern[c, 0, 5, 0], kern[c, 0, 6, 0], kern[c, 0, 7, 0], kern[c, 0, 8, 0])
+        k10, k11, k12, k13, k14, k15, k16, k17, k18 = (kern[c, 1, 0, 0], kern[c, 1, 1, 0], kern[c, 1, 2, 0], kern[c, 1, 3, 0], kern[c, 1, 4, 0], kern[c, 1, 5, 0], kern[c, 1, 6, 0], kern[c, 1, 7, 0], kern[c, 1, 8, 0])
+        k20, k21, k22, k23, k24, k25, k26, k27, k28 = (kern[c, 2, 0, 0], kern[c, 2, 1, 0], kern[c, 2, 2, 0], kern[c, 2, 3, 0], kern[c, 2, 4, 0], kern[c, 2, 5, 0], kern[c, 2, 6, 0], kern[c, 2, 7, 0], kern[c, 2, 8, 0])
+        k30, k31, k32, k33, k34, k35, k36, k37, k38 = (kern[c, 3, 0, 0], kern[c, 3, 1, 0], kern[c, 3, 2, 0], kern[c, 3, 3, 0], kern[c, 3, 4, 0], kern[c, 3, 5, 0], kern[c, 3, 6, 0], kern[c, 3, 7, 0], kern[c, 3, 8, 0])
+        k40, k41, k42, k43, k44, k45, k46, k47, k48 = (kern[c, 4, 0, 0], kern[c, 4, 1, 0], kern[c, 4, 2, 0], kern[c, 4, 3, 0], kern[c, 4, 4, 0], kern[c, 4, 5, 0], kern[c, 4, 6, 0], kern[c, 4, 7, 0], kern[c, 4, 8, 0])
+        for b in range(batch):
+            x0, x1, x2, x3, x4, x5, x6, x7, x8 = (src[n0, b], src[n1, b], src[n2, b], src[n3, b], src[n4, b], src[n5, b],
+                                                  src[n6, b], src[n7, b], src[n8, b])
+            q_out[0, p, b] = reward[0, p, b] + k00 * x0 + k01 * x1 + k02 * x2 + k03 * x3 + k04 * x4 + k05 * x5 + k06 * x6 + k07 * x7 + k08 * x8
+            q_out[1, p, b] = reward[1, p, b] + k10 * x0 + k11 * x1 + k12 * x2 + k13 * x3 + k14 * x4 + k15 * x5 + k16 * x6 + k17 * x7 + k18 * x8
+            q_out[2, p, b] = reward[2, p, b] + k20 * x0 + k21 * x1 + k22 * x2 + k23 * x3 + k24 * x4 + k25 * x5 + k26 * x6 + k27 * x7 + k28 * x8
+            q_out[3, p, b] = reward[3, p, b] + k30 * x0 + k31 * x1 + k32 * x2 + k33 * x3 + k34 * x4 + k35 * x5 + k36 * x6 + k37 * x7 + k38 * x8
+            q_out[4, p, b] = reward[4, p, b] + k40 * x0 + k41 * x1 + k42 * x2 + k43 * x3 + k44 * x4 + k45 * x5 + k46 * x6 + k47 * x7 + k48 * x8
 
 
 @kernel
-def _cell5_lane_max(src, nbp, reward, p, kp, dst, arg):  # pragma: no cover - compiled
-    """V and the first maximal action of one cell, per-lane kernels (kp (A, 9, B))."""
-    s0, s1, s2, s3, s4, s5, s6, s7, s8 = (src[nbp[0]], src[nbp[1]], src[nbp[2]], src[nbp[3]], src[nbp[4]], src[nbp[5]],
-                                          src[nbp[6]], src[nbp[7]], src[nbp[8]])
-    r0, r1, r2, r3, r4 = reward[0, p], reward[1, p], reward[2, p], reward[3, p], reward[4, p]
-    for b in range(src.shape[1]):
-        x0, x1, x2, x3, x4, x5, x6, x7, x8 = s0[b], s1[b], s2[b], s3[b], s4[b], s5[b], s6[b], s7[b], s8[b]
-        q0 = r0[b] + kp[0, 0, b] * x0 + kp[0, 1, b] * x1 + kp[0, 2, b] * x2 + kp[0, 3, b] * x3 + kp[0, 4, b] * x4 + kp[0, 5, b] * x5 + kp[0, 6, b] * x6 + kp[0, 7, b] * x7 + kp[0, 8, b] * x8
-        q1 = r1[b] + kp[1, 0, b] * x0 + kp[1, 1, b] * x1 + kp[1, 2, b] * x2 + kp[1, 3, b] * x3 + kp[1, 4, b] * x4 + kp[1, 5, b] * x5 + kp[1, 6, b] * x6 + kp[1, 7, b] * x7 + kp[1, 8, b] * x8
-        q2 = r2[b] + kp[2, 0, b] * x0 + kp[2, 1, b] * x1 + kp[2, 2, b] * x2 + kp[2, 3, b] * x3 + kp[2, 4, b] * x4 + kp[2, 5, b] * x5 + kp[2, 6, b] * x6 + kp[2, 7, b] * x7 + kp[2, 8, b] * x8
-        q3 = r3[b] + kp[3, 0, b] * x0 + kp[3, 1, b] * x1 + kp[3, 2, b] * x2 + kp[3, 3, b] * x3 + kp[3, 4, b] * x4 + kp[3, 5, b] * x5 + kp[3, 6, b] * x6 + kp[3, 7, b] * x7 + kp[3, 8, b] * x8
-        q4 = r4[b] + kp[4, 0, b] * x0 + kp[4, 1, b] * x1 + kp[4, 2, b] * x2 + kp[4, 3, b] * x3 + kp[4, 4, b] * x4 + kp[4, 5, b] * x5 + kp[4, 6, b] * x6 + kp[4, 7, b] * x7 + kp[4, 8, b] * x8
-        m, i = q0, np.int8(0)
-        t = (q1 > m) | (q1 != q1)  # strictly greater keeps the first maximum; NaN wins
-        m = q1 if t else m
-        i = np.int8(1) if t else i
-        t = (q2 > m) | (q2 != q2)  # strictly greater keeps the first maximum; NaN wins
-        m = q2 if t else m
-        i = np.int8(2) if t else i
-        t = (q3 > m) | (q3 != q3)  # strictly greater keeps the first maximum; NaN wins
-        m = q3 if t else m
-        i = np.int8(3) if t else i
-        t = (q4 > m) | (q4 != q4)  # strictly greater keeps the first maximum; NaN wins
-        m = q4 if t else m
-        i = np.int8(4) if t else i
-        dst[b] = m
-        arg[b] = i
+def _vi5_lane_max(src, nbt, reward, kern, dst, arg):  # pragma: no cover - compiled
+    """One iteration of ``_vi_forward5`` over all cells: V_it and its first maximal action, per-lane kernels (kern (P, A, 9, B))."""
+    cells, batch = reward.shape[1], reward.shape[2]
+    for p in range(cells):
+        n0, n1, n2, n3, n4, n5, n6, n7, n8 = (nbt[p, 0], nbt[p, 1], nbt[p, 2], nbt[p, 3], nbt[p, 4], nbt[p, 5],
+                                              nbt[p, 6], nbt[p, 7], nbt[p, 8])
+        for b in range(batch):
+            x0, x1, x2, x3, x4, x5, x6, x7, x8 = (src[n0, b], src[n1, b], src[n2, b], src[n3, b], src[n4, b], src[n5, b],
+                                                  src[n6, b], src[n7, b], src[n8, b])
+            q0 = reward[0, p, b] + kern[p, 0, 0, b] * x0 + kern[p, 0, 1, b] * x1 + kern[p, 0, 2, b] * x2 + kern[p, 0, 3, b] * x3 + kern[p, 0, 4, b] * x4 + kern[p, 0, 5, b] * x5 + kern[p, 0, 6, b] * x6 + kern[p, 0, 7, b] * x7 + kern[p, 0, 8, b] * x8
+            q1 = reward[1, p, b] + kern[p, 1, 0, b] * x0 + kern[p, 1, 1, b] * x1 + kern[p, 1, 2, b] * x2 + kern[p, 1, 3, b] * x3 + kern[p, 1, 4, b] * x4 + kern[p, 1, 5, b] * x5 + kern[p, 1, 6, b] * x6 + kern[p, 1, 7, b] * x7 + kern[p, 1, 8, b] * x8
+            q2 = reward[2, p, b] + kern[p, 2, 0, b] * x0 + kern[p, 2, 1, b] * x1 + kern[p, 2, 2, b] * x2 + kern[p, 2, 3, b] * x3 + kern[p, 2, 4, b] * x4 + kern[p, 2, 5, b] * x5 + kern[p, 2, 6, b] * x6 + kern[p, 2, 7, b] * x7 + kern[p, 2, 8, b] * x8
+            q3 = reward[3, p, b] + kern[p, 3, 0, b] * x0 + kern[p, 3, 1, b] * x1 + kern[p, 3, 2, b] * x2 + kern[p, 3, 3, b] * x3 + kern[p, 3, 4, b] * x4 + kern[p, 3, 5, b] * x5 + kern[p, 3, 6, b] * x6 + kern[p, 3, 7, b] * x7 + kern[p, 3, 8, b] * x8
+            q4 = reward[4, p, b] + kern[p, 4, 0, b] * x0 + kern[p, 4, 1, b] * x1 + kern[p, 4, 2, b] * x2 + kern[p, 4, 3, b] * x3 + kern[p, 4, 4, b] * x4 + kern[p, 4, 5, b] * x5 + kern[p, 4, 6, b] * x6 + kern[p, 4, 7, b] * x7 + kern[p, 4, 8, b] * x8
+            m, i = q0, np.int8(0)
+            t = (q1 > m) | (q1 != q1)  # strictly greater keeps the first maximum; NaN wins
+            m = q1 if t else m
+            i = np.int8(1) if t else i
+            t = (q2 > m) | (q2 != q2)
+            m = q2 if t else m
+            i = np.int8(2) if t else i
+            t = (q3 > m) | (q3 != q3)
+            m = q3 if t else m
+            i = np.int8(3) if t else i
+            t = (q4 > m) | (q4 != q4)
+            m = q4 if t else m
+            i = np.int8(4) if t else i
+            dst[p, b] = m
+            arg[p, b] = i
 
 
 @kernel
-def _cell5_lane_q(src, nbp, reward, p, kp, q_out):  # pragma: no cover - compiled
-    """Q_K of one cell, per-lane kernels (kp (A, 9, B))."""
-    s0, s1, s2, s3, s4, s5, s6, s7, s8 = (src[nbp[0]], src[nbp[1]], src[nbp[2]], src[nbp[3]], src[nbp[4]], src[nbp[5]],
-                                          src[nbp[6]], src[nbp[7]], src[nbp[8]])
-    r0, r1, r2, r3, r4 = reward[0, p], reward[1, p], reward[2, p], reward[3, p], reward[4, p]
-    o0, o1, o2, o3, o4 = q_out[0, p], q_out[1, p], q_out[2, p], q_out[3, p], q_out[4, p]
-    for b in range(src.shape[1]):
-        x0, x1, x2, x3, x4, x5, x6, x7, x8 = s0[b], s1[b], s2[b], s3[b], s4[b], s5[b], s6[b], s7[b], s8[b]
-        q0 = r0[b] + kp[0, 0, b] * x0 + kp[0, 1, b] * x1 + kp[0, 2, b] * x2 + kp[0, 3, b] * x3 + kp[0, 4, b] * x4 + kp[0, 5, b] * x5 + kp[0, 6, b] * x6 + kp[0, 7, b] * x7 + kp[0, 8, b] * x8
-        q1 = r1[b] + kp[1, 0, b] * x0 + kp[1, 1, b] * x1 + kp[1, 2, b] * x2 + kp[1, 3, b] * x3 + kp[1, 4, b] * x4 + kp[1, 5, b] * x5 + kp[1, 6, b] * x6 + kp[1, 7, b] * x7 + kp[1, 8, b] * x8
-        q2 = r2[b] + kp[2, 0, b] * x0 + kp[2, 1, b] * x1 + kp[2, 2, b] * x2 + kp[2, 3, b] * x3 + kp[2, 4, b] * x4 + kp[2, 5, b] * x5 + kp[2, 6, b] * x6 + kp[2, 7, b] * x7 + kp[2, 8, b] * x8
-        q3 = r3[b] + kp[3, 0, b] * x0 + kp[3, 1, b] * x1 + kp[3, 2, b] * x2 + kp[3, 3, b] * x3 + kp[3, 4, b] * x4 + kp[3, 5, b] * x5 + kp[3, 6, b] * x6 + kp[3, 7, b] * x7 + kp[3, 8, b] * x8
-        q4 = r4[b] + kp[4, 0, b] * x0 + kp[4, 1, b] * x1 + kp[4, 2, b] * x2 + kp[4, 3, b] * x3 + kp[4, 4, b] * x4 + kp[4, 5, b] * x5 + kp[4, 6, b] * x6 + kp[4, 7, b] * x7 + kp[4, 8, b] * x8
-        o0[b] = q0
-        o1[b] = q1
-        o2[b] = q2
-        o3[b] = q3
-        o4[b] = q4
-
+def _vi5_lane_q(src, nbt, reward, kern, q_out):  # pragma: no cover - compiled
+    """One iteration of ``_vi_forward5`` over all cells: Q_K, per-lane kernels (kern (P, A, 9, B))."""
+    cells, batch = reward.shape[1], reward.shape[2]
+    for p in range(cells):
+        n0, n1, n2, n3, n4, n5, n6, n7, n8 = (nbt[p, 0], nbt[p, 1], nbt[p, 2], nbt[p, 3], nbt[p, 4], nbt[p, 5],
+                                              nbt[p, 6], nbt[p, 7], nbt[p, 8])
+        for b in range(batch):
+            x0, x1, x2, x3, x4, x5, x6, x7, x8 = (src[n0, b], src[n1, b], src[n2, b], src[n3, b], src[n4, b], src[n5, b],
+                                                  src[n6, b], src[n7, b], src[n8, b])
+            q_out[0, p, b] = reward[0, p, b] + kern[p, 0, 0, b] * x0 + kern[p, 0, 1, b] * x1 + kern[p, 0, 2, b] * x2 + kern[p, 0, 3, b] * x3 + kern[p, 0, 4, b] * x4 + kern[p, 0, 5, b] * x5 + kern[p, 0, 6, b] * x6 + kern[p, 0, 7, b] * x7 + kern[p, 0, 8, b] * x8
+            q_out[1, p, b] = reward[1, p, b] + kern[p, 1, 0, b] * x0 + kern[p, 1, 1, b] * x1 + kern[p, 1, 2, b] * x2 + kern[p, 1, 3, b] * x3 + kern[p, 1, 4, b] * x4 + kern[p, 1, 5, b] * x5 + kern[p, 1, 6, b] * x6 + kern[p, 1, 7, b] * x7 + kern[p, 1, 8, b] * x8
+            q_out[2, p, b] = reward[2, p, b] + kern[p, 2, 0, b] * x0 + kern[p, 2, 1, b] * x1 + kern[p, 2, 2, b] * x2 + kern[p, 2, 3, b] * x3 + kern[p, 2, 4, b] * x4 + kern[p, 2, 5, b] * x5 + kern[p, 2, 6, b] * x6 + kern[p, 2, 7, b] * x7 + kern[p, 2, 8, b] * x8
+            q_out[3, p, b] = reward[3, p, b] + kern[p, 3, 0, b] * x0 + kern[p, 3, 1, b] * x1 + kern[p, 3, 2, b] * x2 + kern[p, 3, 3, b] * x3 + kern[p, 3, 4, b] * x4 + kern[p, 3, 5, b] * x5 + kern[p, 3, 6, b] * x6 + kern[p, 3, 7, b] * x7 + kern[p, 3, 8, b] * x8
+            q_out[4, p, b] = reward[4, p, b] + kern[p, 4, 0, b] * x0 + kern[p, 4, 1, b] * x1 + kern[p, 4, 2, b] * x2 + kern[p, 4, 3, b] * x3 + kern[p, 4, 4, b] * x4 + kern[p, 4, 5, b] * x5 + kern[p, 4, 6, b] * x6 + kern[p, 4, 7, b] * x7 + kern[p, 4, 8, b] * x8
 
 
 @kernel
@@ -335,6 +333,30 @@ def _vi_forward_any(reward, kern, nb, k, values, best, q_out):  # pragma: no cov
 
 
 @kernel
+def _vi_backward_step(dv, prev, nbt, acc_r, acc_t, kbest, dv_prev, taps):  # pragma: no cover - compiled
+    """One iteration of ``vi_backward``: acc_r += dV_it, then (``taps``) acc_t += V_{it-1}(nb) dV_it and
+    dV_{it-1} = fold(kbest dV_it) (dv_prev written). A kernel of its own so that its arrays are ``noalias``
+    arguments: inside ``vi_backward`` they are local arrays, and LLVM tested every lane loop's rows against
+    each other at run time (~40 instructions per tap and cell, as many as the loop): ~10-15 % faster."""
+    cells, batch = acc_t.shape[1], acc_t.shape[2]
+    for p in range(cells):
+        for b in range(batch):
+            acc_r[p, b] += dv[p, b]
+    if not taps:
+        return
+    for r in range(dv_prev.shape[0]):
+        for b in range(batch):
+            dv_prev[r, b] = 0
+    for p in range(cells):
+        for n in range(9):
+            r = nbt[p, n]
+            for b in range(batch):
+                g = dv[p, b]
+                acc_t[n, p, b] += prev[r, b] * g
+                dv_prev[r, b] += kbest[n, p, b] * g
+
+
+@kernel
 def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, grad_table):  # pragma: no cover
     """grad_q (A, P, B) = dL/dQ_K -> grad_reward (A, P, B) (written) and grad_table (C, A, 9) (added to,
     pass zeros). ``values`` (K, P+1, B) and ``best`` (K-1, P, B) as ``vi_forward`` wrote them (all rows
@@ -361,6 +383,7 @@ def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, gra
     acc_r = np.zeros((cells, batch), dtype)
     acc_t = np.zeros((9, cells, batch), dtype)
     kbest = np.empty((9, cells, batch), dtype)
+    nbt = np.ascontiguousarray(nb.T)  # (P, 9)
 
     # step K: the incoming gradient is dense over the actions
     shared = table.shape[0] == 1  # QMDP-Net
@@ -427,22 +450,10 @@ def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, gra
                             grad_table[c, old, n] += acc_t[n, p, b]
                             acc_t[n, p, b] = 0
                             kbest[n, p, b] = table[c, new, n]
-        for p in range(cells):
-            for b in range(batch):
-                acc_r[p, b] += dv[p, b]
-        if it == 1:  # V_0 = 0: no kernel gradient and nothing further back
+        # V_0 = 0: at it = 1 no kernel gradient and nothing further back
+        _vi_backward_step(dv, values[it - 1], nbt, acc_r, acc_t, kbest, dv_prev, it > 1)
+        if it == 1:
             break
-        prev = values[it - 1]
-        dv_prev[:] = 0
-        for p in range(cells):
-            g_row = dv[p]
-            for n in range(9):
-                row = nb[n, p]
-                v_row, d_row, acc_row, k_row = prev[row], dv_prev[row], acc_t[n, p], kbest[n, p]
-                for b in range(batch):
-                    g = g_row[b]
-                    acc_row[b] += v_row[b] * g
-                    d_row[b] += k_row[b] * g
         dv, dv_prev = dv_prev, dv
 
     for p in range(cells):  # the runs still open used best_1 (acc_t: best_2, which an event at 1 filed)
@@ -467,15 +478,6 @@ def _columns(classes, act, num_actions, out):  # pragma: no cover - compiled
 
 
 @kernel
-def _weigh_cell(acc, z_row, pred_row, w_row, total):  # pragma: no cover - compiled
-    """One cell of a filter step: pred = acc (f_T^F(b)[a]), w = pred * Z, and w added to each lane's total."""
-    for b in range(acc.shape[0]):
-        pred_row[b] = acc[b]
-        w_row[b] = acc[b] * z_row[b]
-        total[b] += w_row[b]
-
-
-@kernel
 def _normalise_step(cur, cells, total, sums_t):  # pragma: no cover - compiled
     """b_t = w / (sum(w) + 1e-8) in place on rows 0..P-1 of cur; sums_t (B,) gets the denominators."""
     for b in range(total.shape[0]):
@@ -488,7 +490,7 @@ def _normalise_step(cur, cells, total, sums_t):  # pragma: no cover - compiled
 
 @kernel
 def _normalise_step_backward(grad_t, carried, cur, pred_t, z_t, sums_t, g, dot, grad_z_t, du):  # pragma: no cover
-    """Backward of ``_weigh_cell`` + ``_normalise_step`` for one step: G = dL/db_t (grad_t + carried from step
+    """Backward of a filter step's weighting (w = pred * Z) and ``_normalise_step`` for one step: G = dL/db_t (grad_t + carried from step
     t+1) -> dL/dw = (G - <G, b_t>) / s, grad_z_t = dL/dw * pred, du = dL/dw * Z (all written)."""
     cells, batch = g.shape
     dot[:] = 0
@@ -519,21 +521,62 @@ def _filter_forward_shared(flat, nb, actions, z_obs, beliefs, pred, sums):  # pr
     class the paper-literal and the exact filter are the same function.)"""
     steps = actions.shape[0]
     cells, batch = z_obs.shape[1], z_obs.shape[2]
-    acc = np.empty(batch, z_obs.dtype)
     total = np.empty(batch, np.float64)
     wts = np.empty((9, batch), flat.dtype)
+    nbt = np.ascontiguousarray(nb.T)  # (P, 9)
     for t in range(steps):
-        prev, cur = beliefs[t], beliefs[t + 1]
         _step_weights(flat, actions[t], wts)
-        total[:] = 0
-        for p in range(cells):
-            acc[:] = 0
-            for n in range(9):
-                v_row, w_row = prev[nb[n, p]], wts[n]
-                for b in range(batch):
-                    acc[b] += w_row[b] * v_row[b]
-            _weigh_cell(acc, z_obs[t, p], pred[t, p], cur[p], total)
-        _normalise_step(cur, cells, total, sums[t])
+        _filter_step_shared(wts, nbt, beliefs[t], z_obs[t], pred[t], beliefs[t + 1], total)
+        _normalise_step(beliefs[t + 1], cells, total, sums[t])
+
+
+@kernel
+def _filter_step_shared(wts, nbt, prev, z_t, pred_t, cur, total):  # pragma: no cover - compiled
+    """One step of ``_filter_forward_shared``: pred = sum_n wts[n] prev(nb(n, p)), w = pred * Z into ``cur``, and
+    ``total`` (B,) = sum_p w. One kernel call per step, arrays indexed in full with each cell's rows hoisted: as
+    ``noalias`` arguments of their own call, ``prev`` and ``cur`` (rows of one array) need no run-time overlap
+    tests, and there is no row view per tap (see ``_vi_forward5``)."""
+    cells, batch = z_t.shape
+    zero = np.zeros(1, z_t.dtype)[0]  # the accumulator's type (float32 sums stay float32)
+    for b in range(batch):
+        total[b] = 0
+    for p in range(cells):
+        n0, n1, n2, n3, n4, n5, n6, n7, n8 = (nbt[p, 0], nbt[p, 1], nbt[p, 2], nbt[p, 3], nbt[p, 4], nbt[p, 5],
+                                              nbt[p, 6], nbt[p, 7], nbt[p, 8])
+        for b in range(batch):
+            acc = zero
+            acc += wts[0, b] * prev[n0, b]
+            acc += wts[1, b] * prev[n1, b]
+            acc += wts[2, b] * prev[n2, b]
+            acc += wts[3, b] * prev[n3, b]
+            acc += wts[4, b] * prev[n4, b]
+            acc += wts[5, b] * prev[n5, b]
+            acc += wts[6, b] * prev[n6, b]
+            acc += wts[7, b] * prev[n7, b]
+            acc += wts[8, b] * prev[n8, b]
+            pred_t[p, b] = acc
+            w = acc * z_t[p, b]
+            cur[p, b] = w
+            total[b] += w
+
+
+@kernel
+def _filter_taps_shared_backward(du, wts, prev, nbt, carried, lane):  # pragma: no cover - compiled
+    """The tap loop of one step of ``_filter_backward_shared``: carried (P+1, B) = dL/db_{t-1} and lane (9, B) =
+    sum_p b_{t-1}(nb(n, p)) du(p), both written. Its own kernel so that the arrays are ``noalias`` arguments."""
+    cells, batch = du.shape
+    for r in range(carried.shape[0]):
+        for b in range(batch):
+            carried[r, b] = 0
+    for n in range(9):
+        for b in range(batch):
+            lane[n, b] = 0
+    for p in range(cells):
+        for n in range(9):
+            r = nbt[p, n]
+            for b in range(batch):
+                carried[r, b] += wts[n, b] * du[p, b]
+                lane[n, b] += prev[r, b] * du[p, b]
 
 
 @kernel
@@ -551,20 +594,12 @@ def _filter_backward_shared(grad_beliefs, flat, nb, actions, z_obs, beliefs, pre
     dot = np.empty(batch, np.float64)
     wts = np.empty((9, batch), flat.dtype)
     lane = np.empty((9, batch), dtype)  # per lane and tap: sum over the cells of b_{t-1}(nb(n, p)) dL/du(p)
+    nbt = np.ascontiguousarray(nb.T)  # (P, 9)
     for t in range(steps - 1, -1, -1):
         cur, prev, act = beliefs[t + 1], beliefs[t], actions[t]
         _step_weights(flat, act, wts)
         _normalise_step_backward(grad_beliefs[t], carried, cur, pred[t], z_obs[t], sums[t], g, dot, grad_z[t], du)
-        carried[:] = 0
-        lane[:] = 0
-        for p in range(cells):
-            du_row = du[p]
-            for n in range(9):
-                row = nb[n, p]
-                d_row, w_row, v_row, l_row = carried[row], wts[n], prev[row], lane[n]
-                for b in range(batch):
-                    d_row[b] += w_row[b] * du_row[b]
-                    l_row[b] += v_row[b] * du_row[b]
+        _filter_taps_shared_backward(du, wts, prev, nbt, carried, lane)
         for b in range(batch):
             a = act[b]
             for n in range(9):
@@ -592,22 +627,60 @@ def filter_forward(flat, num_actions, classes, nb, actions, z_obs, beliefs, exac
         return
     steps = actions.shape[0]
     cells, batch = z_obs.shape[1], z_obs.shape[2]
-    acc = np.empty(batch, z_obs.dtype)
     total = np.empty(batch, np.float64)
     col = np.empty((cells + 1, batch), np.int32)
     for t in range(steps):
-        prev, cur = beliefs[t], beliefs[t + 1]
         _columns(classes, actions[t], num_actions, col)
-        total[:] = 0
-        for p in range(cells):
-            acc[:] = 0
-            for n in range(9):
-                row = nb[n, p]
-                c_row, v_row, tab = (col[row] if exact else col[p]), prev[row], flat[n]
-                for b in range(batch):
-                    acc[b] += tab[c_row[b]] * v_row[b]
-            _weigh_cell(acc, z_obs[t, p], pred[t, p], cur[p], total)
-        _normalise_step(cur, cells, total, sums[t])
+        _filter_step(flat, col, nb, exact, beliefs[t], z_obs[t], pred[t], beliefs[t + 1], total)
+        _normalise_step(beliefs[t + 1], cells, total, sums[t])
+
+
+@kernel
+def _filter_step(flat, col, nb, exact, prev, z_t, pred_t, cur, total):  # pragma: no cover - compiled
+    """One step of ``filter_forward`` (several classes), as ``_filter_step_shared`` with each lane's weight
+    gathered from the table by its column ``col`` (of the source cell with ``exact``, else of the cell)."""
+    cells, batch = z_t.shape
+    zero = np.zeros(1, z_t.dtype)[0]
+    for b in range(batch):
+        total[b] = 0
+    for p in range(cells):
+        n0, n1, n2, n3, n4, n5, n6, n7, n8 = (nb[0, p], nb[1, p], nb[2, p], nb[3, p], nb[4, p], nb[5, p],
+                                              nb[6, p], nb[7, p], nb[8, p])
+        if exact:  # the class of the source cell
+            c0, c1, c2, c3, c4, c5, c6, c7, c8 = n0, n1, n2, n3, n4, n5, n6, n7, n8
+        else:  # the class of the cell itself
+            c0 = c1 = c2 = c3 = c4 = c5 = c6 = c7 = c8 = p
+        for b in range(batch):
+            acc = zero
+            acc += flat[0, col[c0, b]] * prev[n0, b]
+            acc += flat[1, col[c1, b]] * prev[n1, b]
+            acc += flat[2, col[c2, b]] * prev[n2, b]
+            acc += flat[3, col[c3, b]] * prev[n3, b]
+            acc += flat[4, col[c4, b]] * prev[n4, b]
+            acc += flat[5, col[c5, b]] * prev[n5, b]
+            acc += flat[6, col[c6, b]] * prev[n6, b]
+            acc += flat[7, col[c7, b]] * prev[n7, b]
+            acc += flat[8, col[c8, b]] * prev[n8, b]
+            pred_t[p, b] = acc
+            w = acc * z_t[p, b]
+            cur[p, b] = w
+            total[b] += w
+
+
+@kernel
+def _filter_taps_backward(du, flat, col, nb, exact, carried):  # pragma: no cover - compiled
+    """carried (P+1, B) = dL/db_{t-1} of one step of ``filter_backward`` (written); its own kernel so that the
+    arrays are ``noalias`` arguments (no run-time overlap tests per tap loop)."""
+    cells, batch = du.shape
+    for r in range(carried.shape[0]):
+        for b in range(batch):
+            carried[r, b] = 0
+    for p in range(cells):
+        for n in range(9):
+            r = nb[n, p]
+            c = r if exact else p
+            for b in range(batch):
+                carried[r, b] += flat[n, col[c, b]] * du[p, b]
 
 
 @kernel
@@ -632,14 +705,7 @@ def filter_backward(grad_beliefs, flat, num_actions, classes, nb, actions, z_obs
         _columns(classes, actions[t], num_actions, col)
         _normalise_step_backward(grad_beliefs[t], carried, cur, pred[t], z_obs[t], sums[t], g, dot, grad_z[t], du)
         # pred(p) = sum_n flat[n, col] * b_{t-1}(nb(n, p))
-        carried[:] = 0
-        for p in range(cells):
-            du_row = du[p]
-            for n in range(9):
-                row = nb[n, p]
-                c_row, d_row, tab = (col[row] if exact else col[p]), carried[row], flat[n]
-                for b in range(batch):
-                    d_row[b] += tab[c_row[b]] * du_row[b]
+        _filter_taps_backward(du, flat, col, nb, exact, carried)
         for p in range(cells):  # table gradient: 9 different entries per lane in turn, so the adds pipeline
             for b in range(batch):
                 d = du[p, b]
