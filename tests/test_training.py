@@ -155,32 +155,58 @@ def test_clip_global_norm_like_tf():
     assert torch.equal(a.grad, torch.tensor([0.3, 0.0])) and torch.equal(b.grad, torch.tensor([0.4]))
 
 
-def test_clipped_step_equals_clip_then_step_bitwise_across_a_state_roundtrip():
-    # the trainer's fused path (flat buffers) against the two reference calls, on a real network's 16 tensors,
-    # with clipping active and not, and after load_state_dict (which replaces the state tensors)
+def _lockstep(monkeypatch, kernels: str, scales, resume_at=None):
+    """A reference network (clip_grad_global_norm_ + step) and one stepped by ``clipped_step`` with
+    $TRANSNET_KERNELS = ``kernels``, on the same random gradients; yields (ref, fast, opts, norms) per step."""
     import copy
 
     from transnet.models import ModelConfig, build_model
+    monkeypatch.setenv("TRANSNET_KERNELS", kernels)
     ref, fast = build_model(ModelConfig(), seed=0), build_model(ModelConfig(), seed=0)
     opt_ref = TF1RMSProp(ref.parameters(), lr=1e-3, decay=0.9, momentum=0.5)
     opt_fast = TF1RMSProp(fast.parameters(), lr=1e-3, decay=0.9, momentum=0.5)
     g = torch.Generator().manual_seed(0)
-    for step, scale in enumerate([10.0, 0.01, 3.0, 0.1, 5.0]):
+    for step, scale in enumerate(scales):
         for p, q in zip(ref.parameters(), fast.parameters()):
             p.grad = torch.randn(p.shape, generator=g) * scale
             q.grad = p.grad.clone()
         n_ref = clip_grad_global_norm_(ref.parameters(), 1.0)
         opt_ref.step()
         n_fast = opt_fast.clipped_step(1.0)
+        yield ref, fast, opt_ref, opt_fast, n_ref, n_fast
+        if step == resume_at:  # resume: a fresh optimiser from the saved state
+            old, opt_fast = opt_fast, TF1RMSProp(fast.parameters(), lr=1e-3, decay=0.9, momentum=0.5)
+            opt_fast.load_state_dict(copy.deepcopy(old.state_dict()))  # as from a file: no shared tensors
+
+
+def test_clipped_step_tensor_path_equals_clip_then_step_bitwise_across_a_state_roundtrip(monkeypatch):
+    # the flat-buffer tensor path (CUDA, or TRANSNET_KERNELS=tensor) against the two reference calls, on a real
+    # network's 16 tensors, with clipping active and not, and after load_state_dict (which replaces the state)
+    for ref, fast, opt_ref, opt_fast, n_ref, n_fast in _lockstep(monkeypatch, "tensor", [10.0, 0.01, 3.0, 0.1, 5.0],
+                                                                 resume_at=2):
         assert torch.equal(n_ref, n_fast)
         for p, q in zip(ref.parameters(), fast.parameters()):
             assert torch.equal(p, q)
-        if step == 2:  # resume: a fresh optimiser from the saved state
-            opt_fast = TF1RMSProp(fast.parameters(), lr=1e-3, decay=0.9, momentum=0.5)
-            opt_fast.load_state_dict(copy.deepcopy(opt_ref.state_dict()))  # as from a file: no shared tensors
     for p, q in zip(ref.parameters(), fast.parameters()):
         assert torch.equal(opt_ref.state[p]["ms"], opt_fast.state[q]["ms"])
         assert torch.equal(opt_ref.state[p]["mom"], opt_fast.state[q]["mom"])
+
+
+def test_clipped_step_kernel_agrees_to_rounding_and_resumes_bitwise(monkeypatch):
+    # the CPU kernel (cpu_kernels.rmsprop_clipped) against the two reference calls: its norms are float64 sums
+    # rounded once and its square roots correctly rounded (torch's float32 reductions and vectorised sqrt are
+    # not), so the two agree to rounding, with clipping active and not; and a state round trip changes no bit
+    scales = [10.0, 0.01, 3.0, 0.1, 5.0, 1e-3]
+    runs = []
+    for resume_at in (None, 2):
+        for ref, fast, opt_ref, opt_fast, n_ref, n_fast in _lockstep(monkeypatch, "auto", scales, resume_at):
+            assert n_fast.item() == pytest.approx(n_ref.item(), rel=1e-6)
+            for p, q in zip(ref.parameters(), fast.parameters()):
+                torch.testing.assert_close(q, p, rtol=1e-5, atol=1e-8)
+        for p, q in zip(ref.parameters(), fast.parameters()):
+            torch.testing.assert_close(opt_fast.state[q]["ms"], opt_ref.state[p]["ms"], rtol=1e-5, atol=0)
+        runs.append([q.detach().clone() for q in fast.parameters()])
+    assert all(torch.equal(a, b) for a, b in zip(*runs))
 
 
 # --- schedule -------------------------------------------------------------------------------------

@@ -930,3 +930,35 @@ def policy_backward(grad_out, q, beliefs, grad_beliefs, grad_q):  # pragma: no c
                 g_row, b_row = grad_out[t, a], beliefs[t + 1, p]
                 for b in range(batch):
                     gq_row[b] += b_row[b] * g_row[b]
+
+
+# -- optimiser ----------------------------------------------------------------------------------------------------
+
+
+@kernel
+def rmsprop_clipped(g, offsets, ms, mom, lr, rho, mu, eps, clip):  # pragma: no cover - compiled
+    """TF's ``clip_by_global_norm`` then TF1's ``ApplyRMSProp`` on flat buffers (``optim.TF1RMSProp.clipped_step``):
+    g, ms, mom (N,) float32 (g is scaled in place, ms and mom updated), offsets (T+1,) int64 the parameter tensors'
+    bounds in the flat buffers; lr, rho, mu, eps, clip float32 scalars. Returns the global norm before clipping.
+
+    The global norm is TF's: the norm of the per-tensor norms, each a float64 sum of squares rounded to float32
+    (the tensor path's float32 reductions agree to rounding). Then, in float32 and in the tensor path's order of
+    operations: g *= clip / max(norm, clip); ms = ms rho + (1 - rho) g g; mom = mom mu + (lr g) / sqrt(ms + eps)."""
+    tensors = offsets.shape[0] - 1
+    total = 0.0
+    for i in range(tensors):
+        s = 0.0
+        for j in range(offsets[i], offsets[i + 1]):
+            s += np.float64(g[j]) * np.float64(g[j])
+        n = np.float32(np.sqrt(s))
+        total += np.float64(n) * np.float64(n)
+    norm = np.float32(np.sqrt(total))
+    scale = clip / (norm if norm > clip else clip)
+    keep = np.float32(1.0) - rho
+    for j in range(g.shape[0]):
+        x = g[j] * scale
+        g[j] = x
+        m = ms[j] * rho + keep * x * x
+        ms[j] = m
+        mom[j] = mom[j] * mu + (lr * x) / np.sqrt(m + eps)  # addcdiv_: self + (value * t1) / t2
+    return norm

@@ -13,7 +13,10 @@ from __future__ import annotations
 
 from typing import Iterable
 
+import numpy as np
 import torch
+
+from transnet.models.backend import cpu_kernels, use_fused
 
 
 class TF1RMSProp(torch.optim.Optimizer):
@@ -72,6 +75,13 @@ class TF1RMSProp(torch.optim.Optimizer):
         lr, rho, mu, eps = group["lr"], group["decay"], group["momentum"], group["epsilon"]
         ms, mom, views = self._flat_state(params)
         g = torch.cat([p.grad.reshape(-1) for p in params])
+        kernels = cpu_kernels() if g.dtype == torch.float32 and use_fused(g, ms) else None
+        if kernels is not None:  # CPU: norms, clipping and the update in one kernel (~30 tensor ops fewer)
+            f32 = np.float32
+            norm = kernels.rmsprop_clipped(g.numpy(), self._offsets, ms.numpy(), mom.numpy(), f32(lr), f32(rho),
+                                           f32(mu), f32(eps), f32(clip_norm))
+            torch._foreach_sub_(params, views)
+            return torch.tensor(norm)
         # per-tensor norms as clip_grad_global_norm_ computes them (same elements, same order), then the global one
         norm = global_norm(g.split(self._sizes))
         g.mul_(clip_norm / torch.clamp(norm, min=clip_norm))
@@ -88,6 +98,7 @@ class TF1RMSProp(torch.optim.Optimizer):
         if flat is not None and flat[0] == [id(p) for p in params]:
             return flat[1], flat[2], flat[3]
         self._sizes = [p.numel() for p in params]
+        self._offsets = np.cumsum([0] + self._sizes, dtype=np.int64)
         if all(self.state[p] for p in params):
             ms = torch.cat([self.state[p]["ms"].reshape(-1) for p in params])
             mom = torch.cat([self.state[p]["mom"].reshape(-1) for p in params])
