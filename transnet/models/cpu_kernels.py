@@ -333,27 +333,48 @@ def _vi_forward_any(reward, kern, nb, k, values, best, q_out):  # pragma: no cov
 
 
 @kernel
-def _vi_backward_step(dv, prev, nbt, acc_r, acc_t, kbest, dv_prev, taps):  # pragma: no cover - compiled
-    """One iteration of ``vi_backward``: acc_r += dV_it, then (``taps``) acc_t += V_{it-1}(nb) dV_it and
-    dV_{it-1} = fold(kbest dV_it) (dv_prev written). A kernel of its own so that its arrays are ``noalias``
-    arguments: inside ``vi_backward`` they are local arrays, and LLVM tested every lane loop's rows against
-    each other at run time (~40 instructions per tap and cell, as many as the loop): ~10-15 % faster."""
-    cells, batch = acc_t.shape[1], acc_t.shape[2]
+def _vi_backward_iteration(it, k, dv, prev, nbt, best, classes, table, acc_r, acc_t, kbest, dv_prev, grad_reward,
+                           grad_table):  # pragma: no cover - compiled
+    """Iteration ``it`` (K-1 .. 1) of ``vi_backward``, cell by cell: the events of the cell (runs of one action
+    that end here are filed under it, best_{it+1}), acc_r += dV_it, then for it > 1 the taps: acc_t += V_{it-1}(nb)
+    dV_it and dV_{it-1} = fold(kbest dV_it) into dv_prev (written). acc_t and kbest are (P, 9, B), so a cell's
+    taps are one block, which its events and its tap loop touch one after the other.
+
+    One call per iteration with every array an argument: as local arrays of ``vi_backward`` they were not
+    ``noalias`` (LLVM tested the rows of each lane loop against each other at run time), and filing all events
+    of an iteration before its tap loop fetched each event's 9 accumulators and kernels a second time (about
+    half of the backward went to events). The same operations in the same order per entry: the same bits."""
+    cells, batch = acc_r.shape
+    taps = it > 1
+    if taps:
+        for r in range(dv_prev.shape[0]):
+            for b in range(batch):
+                dv_prev[r, b] = 0
+    now, before = it - 1, it  # best[now] = best_it, best[before] = best_{it+1}
     for p in range(cells):
+        if it < k - 1:
+            differ = 0
+            for b in range(batch):  # branch-free (vectorised) test first: most cells have no event
+                differ |= best[now, p, b] ^ best[before, p, b]
+            if differ != 0:
+                for b in range(batch):
+                    if best[now, p, b] != best[before, p, b]:
+                        c, old, new = classes[p, b], best[before, p, b], best[now, p, b]
+                        grad_reward[old, p, b] += acc_r[p, b]
+                        acc_r[p, b] = 0
+                        for n in range(9):
+                            grad_table[c, old, n] += acc_t[p, n, b]
+                            acc_t[p, n, b] = 0
+                            kbest[p, n, b] = table[c, new, n]
         for b in range(batch):
             acc_r[p, b] += dv[p, b]
-    if not taps:
-        return
-    for r in range(dv_prev.shape[0]):
-        for b in range(batch):
-            dv_prev[r, b] = 0
-    for p in range(cells):
-        for n in range(9):
-            r = nbt[p, n]
-            for b in range(batch):
-                g = dv[p, b]
-                acc_t[n, p, b] += prev[r, b] * g
-                dv_prev[r, b] += kbest[n, p, b] * g
+        if taps:
+            for n in range(9):
+                r = nbt[p, n]
+                for b in range(batch):
+                    g = dv[p, b]
+                    acc_t[p, n, b] += prev[r, b] * g
+                    dv_prev[r, b] += kbest[p, n, b] * g
 
 
 @kernel
@@ -381,8 +402,8 @@ def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, gra
     dv = np.zeros((cells + 1, batch), dtype)  # dL/dV_it; row P collects the out-of-grid taps (ignored)
     dv_prev = np.zeros((cells + 1, batch), dtype)
     acc_r = np.zeros((cells, batch), dtype)
-    acc_t = np.zeros((9, cells, batch), dtype)
-    kbest = np.empty((9, cells, batch), dtype)
+    acc_t = np.zeros((cells, 9, batch), dtype)
+    kbest = np.empty((cells, 9, batch), dtype)
     nbt = np.ascontiguousarray(nb.T)  # (P, 9)
 
     # step K: the incoming gradient is dense over the actions
@@ -429,31 +450,10 @@ def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, gra
         for b in range(batch):
             c, a = classes[p, b], best[k - 2, p, b]
             for n in range(9):
-                kbest[n, p, b] = table[c, a, n]
-    for it in range(k - 1, 0, -1):
-        now = best[it - 1]  # best_it
-        if it < k - 1:  # runs that end here are filed under the action they used, best_{it+1}
-            before = best[it]
-            for p in range(cells):
-                now_row, before_row = now[p], before[p]
-                differ = 0
-                for b in range(batch):  # branch-free (vectorised) test first: most rows have no event
-                    differ |= now_row[b] ^ before_row[b]
-                if differ == 0:
-                    continue
-                for b in range(batch):
-                    if now_row[b] != before_row[b]:
-                        c, old, new = classes[p, b], before[p, b], now[p, b]
-                        grad_reward[old, p, b] += acc_r[p, b]
-                        acc_r[p, b] = 0
-                        for n in range(9):
-                            grad_table[c, old, n] += acc_t[n, p, b]
-                            acc_t[n, p, b] = 0
-                            kbest[n, p, b] = table[c, new, n]
-        # V_0 = 0: at it = 1 no kernel gradient and nothing further back
-        _vi_backward_step(dv, values[it - 1], nbt, acc_r, acc_t, kbest, dv_prev, it > 1)
-        if it == 1:
-            break
+                kbest[p, n, b] = table[c, a, n]
+    for it in range(k - 1, 0, -1):  # V_0 = 0: at it = 1 no kernel gradient and nothing further back
+        _vi_backward_iteration(it, k, dv, values[it - 1], nbt, best, classes, table, acc_r, acc_t, kbest, dv_prev,
+                               grad_reward, grad_table)
         dv, dv_prev = dv_prev, dv
 
     for p in range(cells):  # the runs still open used best_1 (acc_t: best_2, which an event at 1 filed)
@@ -461,7 +461,7 @@ def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, gra
             c, a = classes[p, b], best[0, p, b]
             grad_reward[a, p, b] += acc_r[p, b]
             for n in range(9):
-                grad_table[c, a, n] += acc_t[n, p, b]
+                grad_table[c, a, n] += acc_t[p, n, b]
 
 
 # -- belief filter ---------------------------------------------------------------------------------

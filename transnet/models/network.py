@@ -188,7 +188,7 @@ class _PatchModels(torch.autograd.Function):
         w1 = r_w1.view(r_w1.shape[0], -1)
         grad_r_b1 = g_r.sum(dim=1)
         grad_r_w1 = g_r @ hidden  # (A, hidden)
-        g_h = (g_r.t() @ w1).mul_(hidden > 0)  # (U, hidden)
+        g_h = torch.ops.aten.threshold_backward(g_r.t() @ w1, hidden, 0.0)  # (U, hidden): relu backward, one op
         grad_r_b0 = g_h.sum(dim=0)
         grad_r_w0 = g_h.t() @ patches  # (hidden, (ch+1)*9)
         # f_Z: z = s / (sum_o s + 1e-8), s = sigmoid(Wz x + bz), Wz = W1 W0, bz = W1 b0 + b1
