@@ -181,7 +181,8 @@ class Trainer:
         B = traj.shape[0]
         H, W = self.data.shape
         image = self.images[batches["image"][i]]
-        goal = F.one_hot(self.goals[traj], H * W).to(image.dtype).view(B, H, W)
+        # the goal map: F.one_hot's value checks (a min/max and two host syncs) cost more than this scatter
+        goal = image.new_zeros(B, H * W).scatter_(1, self.goals[traj].view(B, 1), 1.0).view(B, H, W)
         logits, belief = model(image, goal, self.b0[traj], batches["isstart"][i], batches["actions"][i],
                                batches["obs"][i], belief)
         ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), batches["labels"][i].reshape(-1),
