@@ -148,37 +148,43 @@ class ObservationWeights(nn.Module):
 class _PatchModels(torch.autograd.Function):
     """f_R and f_Z on the distinct patches, gathered to every cell in value iteration's cell-major layout, with a
     hand-written backward (CPU, ``network.forward``). The same maths as ``RewardModel``/``ObservationModel`` +
-    ``patches.gather_columns``, to rounding; one autograd node instead of ~15 (forward + backward 2.4-2.5 ->
-    2.2-2.3 ms at U = 1,016 patches, of a ~9 ms QMDP-Net training step)."""
+    ``patches.gather_columns``, to rounding; one autograd node instead of ~15.
+
+    The GEMMs are oriented for MKL, whose speed at these skinny shapes depends on the layout far more than on the
+    flops (one thread, U = 1,016 patches, AMD EPYC Zen 2): f_R's output layer as (A, hidden) @ (hidden, U), 67 µs,
+    where (U, hidden) @ (hidden, A) took 166-300 µs; f_Z and the weight gradients against the transposed patches
+    (a contiguous (ch*9, U) copy) rather than a strided column slice of them (31 µs instead of 82 for f_Z's). The
+    outputs come out channel-first, as the gathers want them, with no transposing copy."""
 
     @staticmethod
     def forward(ctx, patches, inverse_cm, cells, r_w0, r_b0, r_w1, r_b1, z_w0, z_b0, z_w1, z_b1):
         # patches (U, (ch+1)*9); inverse_cm (P*B,) long, cell-major; conv weights as the modules hold them
         # -> reward (A, P, B), z (O, P, B)
         kernels = cpu_kernels()
-        z_cols = patches[:, :z_w0[0].numel()]  # f_Z sees the image channels only
+        patches_t = patches.t().contiguous()  # ((ch+1)*9, U)
+        z_cols_t = patches_t[:z_w0[0].numel()]  # f_Z sees the image channels only: (ch*9, U)
         w0, w1 = r_w0.view(r_w0.shape[0], -1), r_w1.view(r_w1.shape[0], -1)  # (hidden, (ch+1)*9), (A, hidden)
         hidden = torch.addmm(r_b0, patches, w0.t()).relu_()  # (U, hidden)
-        r_rows = torch.addmm(r_b1, hidden, w1.t())  # (U, A)
+        r_t = torch.addmm(r_b1.unsqueeze(1), w1, hidden.t())  # (A, U)
         zw, zb = ObservationModel.compose(z_w0, z_b0, z_w1, z_b1)  # (O, ch*9), (O,)
-        sig = torch.sigmoid(torch.addmm(zb, z_cols, zw.t()))  # (U, O)
-        total = sig.sum(dim=1, keepdim=True) + 1e-8
-        z_rows = sig / total
+        sig = torch.sigmoid(torch.addmm(zb.unsqueeze(1), zw, z_cols_t))  # (O, U)
+        total = sig.sum(dim=0, keepdim=True) + 1e-8  # (1, U)
+        z_t = sig / total
         index = inverse_cm.numpy()
-        reward = r_rows.new_empty(r_rows.shape[1], index.shape[0])
-        z = r_rows.new_empty(z_rows.shape[1], index.shape[0])
-        kernels.gather_columns(r_rows.t().contiguous().numpy(), index, reward.numpy())
-        kernels.gather_columns(z_rows.t().contiguous().numpy(), index, z.numpy())
-        ctx.save_for_backward(patches, inverse_cm, hidden, sig, total, z_rows, r_w0, r_w1, z_w0, z_b0, z_w1)
+        reward = r_t.new_empty(r_t.shape[0], index.shape[0])
+        z = r_t.new_empty(z_t.shape[0], index.shape[0])
+        kernels.gather_columns(r_t.numpy(), index, reward.numpy())
+        kernels.gather_columns(z_t.numpy(), index, z.numpy())
+        ctx.save_for_backward(patches_t, inverse_cm, hidden, sig, total, z_t, r_w0, r_w1, z_w0, z_b0, z_w1)
         batch = index.shape[0] // cells
         return reward.view(-1, cells, batch), z.view(-1, cells, batch)
 
     @staticmethod
     def backward(ctx, grad_reward, grad_z):
-        patches, inverse_cm, hidden, sig, total, z_rows, r_w0, r_w1, z_w0, z_b0, z_w1 = ctx.saved_tensors
+        patches_t, inverse_cm, hidden, sig, total, z_t, r_w0, r_w1, z_w0, z_b0, z_w1 = ctx.saved_tensors
         kernels = cpu_kernels()
         index = inverse_cm.numpy()
-        units = patches.shape[0]
+        units = patches_t.shape[1]
         g_r = grad_reward.new_zeros(grad_reward.shape[0], units)  # (A, U): sum over the cells of each patch
         g_z = grad_z.new_zeros(grad_z.shape[0], units)  # (O, U)
         kernels.scatter_add_columns(grad_reward.reshape(grad_reward.shape[0], -1).contiguous().numpy(), index,
@@ -190,19 +196,17 @@ class _PatchModels(torch.autograd.Function):
         grad_r_w1 = g_r @ hidden  # (A, hidden)
         g_h = torch.ops.aten.threshold_backward(g_r.t() @ w1, hidden, 0.0)  # (U, hidden): relu backward, one op
         grad_r_b0 = g_h.sum(dim=0)
-        grad_r_w0 = g_h.t() @ patches  # (hidden, (ch+1)*9)
+        grad_r_w0 = (patches_t @ g_h).t()  # (hidden, (ch+1)*9)
         # f_Z: z = s / (sum_o s + 1e-8), s = sigmoid(Wz x + bz), Wz = W1 W0, bz = W1 b0 + b1
-        g_zt = g_z.t()  # (U, O)
-        g_s = (g_zt - (g_zt * z_rows).sum(dim=1, keepdim=True)) / total
-        g_pre = g_s * sig * (1 - sig)  # (U, O)
-        grad_bz = g_pre.sum(dim=0)  # (O,)
-        z_cols = patches[:, :z_w0[0].numel()]
-        grad_wz = g_pre.t() @ z_cols  # (O, ch*9)
+        g_s = (g_z - (g_z * z_t).sum(dim=0, keepdim=True)) / total  # (O, U)
+        g_pre = g_s * sig * (1 - sig)
+        grad_bz = g_pre.sum(dim=1)  # (O,)
+        grad_wz = g_pre @ patches_t[:z_w0[0].numel()].t()  # (O, ch*9)
         zw0, zw1 = z_w0.view(z_w0.shape[0], -1), z_w1.view(z_w1.shape[0], -1)
         grad_z_w1 = torch.addr(grad_wz @ zw0.t(), grad_bz, z_b0)  # (O, hidden)
         grad_z_w0 = zw1.t() @ grad_wz  # (hidden, ch*9)
         grad_z_b0 = zw1.t() @ grad_bz
-        return (None, None, None, grad_r_w0.view_as(r_w0), grad_r_b0, grad_r_w1.view_as(r_w1), grad_r_b1,
+        return (None, None, None, grad_r_w0.reshape(r_w0.shape), grad_r_b0, grad_r_w1.view_as(r_w1), grad_r_b1,
                 grad_z_w0.view_as(z_w0), grad_z_b0, grad_z_w1.view_as(z_w1), grad_bz)
 
 
