@@ -145,6 +145,9 @@ def test_paper_dag_job_counts_and_paths(workdir):
     out = res.stdout
     # V1 has its own training run on the Maze 9x9 S data; Table 2's 10,000 reuses Table 1's run
     assert "--data results/paper/data/maze9_s/train_n10000_s0.npz --model transnet --out-dir results/paper/models/dynmaze_v1/transnet/n10000/s0" in out
+    # ... with a seed of its own (seed + 100): with the Maze run's seed it would repeat that run bit for bit
+    assert "--out-dir results/paper/models/dynmaze_v1/transnet/n10000/s1 --seed 101 " in out
+    assert "--out-dir results/paper/models/maze9_s/transnet/n10000/s1 --seed 1 " in out
     assert out.count("--out-dir results/paper/models/grid10_s/transnet/n10000/s0 ") == 1
     # the similar-training-time snapshots (V2 QMDP-Net at 250)
     assert "models/dynmaze_v2/qmdpnet/n10000/s0/snapshots/epoch_0250.pt" in out

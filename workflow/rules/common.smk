@@ -170,6 +170,16 @@ def train_data_domain(domain):
     return "maze9_s" if domain == "dynmaze_v1" else domain
 
 
+V1_SEED_OFFSET = 100  # V1's own training runs: initialisation and batch order seed = table seed + this
+
+
+def train_seed(domain, seed):
+    """The ``train --seed`` of `domain`'s run for table seed `seed`. V1 trains on the Maze 9x9 S dataset of the
+    same seed (SPEC Q3: a new run on the Maze data); with the Maze run's own seed it would be that run again,
+    bit for bit (the same config.json), so its initialisation and batch order get a seed of their own."""
+    return int(seed) + V1_SEED_OFFSET if domain == "dynmaze_v1" else int(seed)
+
+
 def model_domain(domain):
     """Domain whose trained networks are evaluated on `domain` (V1 may reuse the maze models, SPEC Q3)."""
     if domain == "dynmaze_v1" and config["data"]["v1_training"] == "maze_model":

@@ -28,6 +28,7 @@ rule train_learned_policy:
         log=f"{RESULTS}/models/{{domain}}/transnet_learned/n{{ntraj}}/s{{seed}}/log.csv",
         snapshots=directory(f"{RESULTS}/models/{{domain}}/transnet_learned/n{{ntraj}}/s{{seed}}/snapshots"),
     params:
+        seed=lambda wc: train_seed(wc.domain, wc.seed),
         out_dir=lambda wc, output: os.path.dirname(output.best),
         max_epochs=config["train"]["max_epochs"],
         snapshot_every=config["train"]["snapshot_every"],
@@ -49,7 +50,7 @@ rule train_learned_policy:
         "../envs/transnet.yaml"
     shell:
         "python -m transnet train --data {input.data} --model transnet_learned --out-dir {params.out_dir}"
-        " --seed {wildcards.seed} --threads {threads} --device {params.device}"
+        " --seed {params.seed} --threads {threads} --device {params.device}"
         " --max-epochs {params.max_epochs} --snapshot-every {params.snapshot_every} --batch-size {params.batch_size}"
         " --curriculum {params.curriculum} {params.learned}"
         " {params.exact_belief}"

@@ -1,5 +1,5 @@
 # Imitation training of QMDP-Net and TransNet (SPEC §5). One run per (domain, model, size, seed);
-# Dynamic Maze V1 trains on the Maze 9x9 S dataset (SPEC §3).
+# Dynamic Maze V1 trains on the Maze 9x9 S dataset (SPEC §3), with a seed of its own (common.train_seed).
 
 
 rule train_policy:
@@ -10,6 +10,7 @@ rule train_policy:
         log=f"{RESULTS}/models/{{domain}}/{{model}}/n{{ntraj}}/s{{seed}}/log.csv",
         snapshots=directory(f"{RESULTS}/models/{{domain}}/{{model}}/n{{ntraj}}/s{{seed}}/snapshots"),
     params:
+        seed=lambda wc: train_seed(wc.domain, wc.seed),
         out_dir=lambda wc, output: os.path.dirname(output.best),
         max_epochs=config["train"]["max_epochs"],
         snapshot_every=config["train"]["snapshot_every"],
@@ -30,7 +31,7 @@ rule train_policy:
         "../envs/transnet.yaml"
     shell:
         "python -m transnet train --data {input.data} --model {wildcards.model} --out-dir {params.out_dir}"
-        " --seed {wildcards.seed} --threads {threads} --device {params.device}"
+        " --seed {params.seed} --threads {threads} --device {params.device}"
         " --max-epochs {params.max_epochs} --snapshot-every {params.snapshot_every} --batch-size {params.batch_size}"
         " --curriculum {params.curriculum}"
         " {params.exact_belief}"

@@ -213,7 +213,8 @@ properties:
         default: false
       v1_training:
         description: >
-          Dynamic Maze V1 networks (SPEC Q3): "maze_data" = own training run on the Maze 9x9 S dataset (default);
+          Dynamic Maze V1 networks (SPEC Q3): "maze_data" = own training run on the Maze 9x9 S dataset (default;
+          its initialisation and batch order are seeded with seed + 100, else it would repeat the Maze run);
           "maze_model" = reuse the Maze 9x9 S models (the allowed shortcut).
         enum: [maze_data, maze_model]
         default: maze_data
