@@ -122,25 +122,33 @@ def _vi_forward5(reward, kern, nb, k, values, best, q_out):  # pragma: no cover 
 
 
 @kernel
+def _first_max5(q0, q1, q2, q3, q4):  # pragma: no cover - compiled
+    """(max, first argmax as int8) of five Q values: strictly greater keeps the first maximum; NaN wins
+    (``torch.max(dim)``/``torch.amax``). Scalar, so LLVM inlines it into the callers' vectorised lane loops."""
+    m, i = q0, np.int8(0)
+    t = (q1 > m) | (q1 != q1)
+    m = q1 if t else m
+    i = np.int8(1) if t else i
+    t = (q2 > m) | (q2 != q2)
+    m = q2 if t else m
+    i = np.int8(2) if t else i
+    t = (q3 > m) | (q3 != q3)
+    m = q3 if t else m
+    i = np.int8(3) if t else i
+    t = (q4 > m) | (q4 != q4)
+    m = q4 if t else m
+    i = np.int8(4) if t else i
+    return m, i
+
+
+@kernel
 def _vi5_first(reward, dst, arg):  # pragma: no cover - compiled
     """V_1 = max_a R and its first argmax (dst (P+1, B), arg (P, B))."""
     cells, batch = reward.shape[1], reward.shape[2]
     for p in range(cells):
         for b in range(batch):
             q0, q1, q2, q3, q4 = reward[0, p, b], reward[1, p, b], reward[2, p, b], reward[3, p, b], reward[4, p, b]
-            m, i = q0, np.int8(0)
-            t = (q1 > m) | (q1 != q1)  # strictly greater keeps the first maximum; NaN wins
-            m = q1 if t else m
-            i = np.int8(1) if t else i
-            t = (q2 > m) | (q2 != q2)
-            m = q2 if t else m
-            i = np.int8(2) if t else i
-            t = (q3 > m) | (q3 != q3)
-            m = q3 if t else m
-            i = np.int8(3) if t else i
-            t = (q4 > m) | (q4 != q4)
-            m = q4 if t else m
-            i = np.int8(4) if t else i
+            m, i = _first_max5(q0, q1, q2, q3, q4)
             dst[p, b] = m
             arg[p, b] = i
 
@@ -167,19 +175,7 @@ def _vi5_shared_max(src, nbt, reward, kern, dst, arg):  # pragma: no cover - com
             q2 = reward[2, p, b] + k20 * x0 + k21 * x1 + k22 * x2 + k23 * x3 + k24 * x4 + k25 * x5 + k26 * x6 + k27 * x7 + k28 * x8
             q3 = reward[3, p, b] + k30 * x0 + k31 * x1 + k32 * x2 + k33 * x3 + k34 * x4 + k35 * x5 + k36 * x6 + k37 * x7 + k38 * x8
             q4 = reward[4, p, b] + k40 * x0 + k41 * x1 + k42 * x2 + k43 * x3 + k44 * x4 + k45 * x5 + k46 * x6 + k47 * x7 + k48 * x8
-            m, i = q0, np.int8(0)
-            t = (q1 > m) | (q1 != q1)  # strictly greater keeps the first maximum; NaN wins
-            m = q1 if t else m
-            i = np.int8(1) if t else i
-            t = (q2 > m) | (q2 != q2)
-            m = q2 if t else m
-            i = np.int8(2) if t else i
-            t = (q3 > m) | (q3 != q3)
-            m = q3 if t else m
-            i = np.int8(3) if t else i
-            t = (q4 > m) | (q4 != q4)
-            m = q4 if t else m
-            i = np.int8(4) if t else i
+            m, i = _first_max5(q0, q1, q2, q3, q4)
             dst[p, b] = m
             arg[p, b] = i
 
@@ -223,19 +219,7 @@ def _vi5_lane_max(src, nbt, reward, kern, dst, arg):  # pragma: no cover - compi
             q2 = reward[2, p, b] + kern[p, 2, 0, b] * x0 + kern[p, 2, 1, b] * x1 + kern[p, 2, 2, b] * x2 + kern[p, 2, 3, b] * x3 + kern[p, 2, 4, b] * x4 + kern[p, 2, 5, b] * x5 + kern[p, 2, 6, b] * x6 + kern[p, 2, 7, b] * x7 + kern[p, 2, 8, b] * x8
             q3 = reward[3, p, b] + kern[p, 3, 0, b] * x0 + kern[p, 3, 1, b] * x1 + kern[p, 3, 2, b] * x2 + kern[p, 3, 3, b] * x3 + kern[p, 3, 4, b] * x4 + kern[p, 3, 5, b] * x5 + kern[p, 3, 6, b] * x6 + kern[p, 3, 7, b] * x7 + kern[p, 3, 8, b] * x8
             q4 = reward[4, p, b] + kern[p, 4, 0, b] * x0 + kern[p, 4, 1, b] * x1 + kern[p, 4, 2, b] * x2 + kern[p, 4, 3, b] * x3 + kern[p, 4, 4, b] * x4 + kern[p, 4, 5, b] * x5 + kern[p, 4, 6, b] * x6 + kern[p, 4, 7, b] * x7 + kern[p, 4, 8, b] * x8
-            m, i = q0, np.int8(0)
-            t = (q1 > m) | (q1 != q1)  # strictly greater keeps the first maximum; NaN wins
-            m = q1 if t else m
-            i = np.int8(1) if t else i
-            t = (q2 > m) | (q2 != q2)
-            m = q2 if t else m
-            i = np.int8(2) if t else i
-            t = (q3 > m) | (q3 != q3)
-            m = q3 if t else m
-            i = np.int8(3) if t else i
-            t = (q4 > m) | (q4 != q4)
-            m = q4 if t else m
-            i = np.int8(4) if t else i
+            m, i = _first_max5(q0, q1, q2, q3, q4)
             dst[p, b] = m
             arg[p, b] = i
 
