@@ -9,7 +9,9 @@
 #   tables/results.csv, tables/table{1,2,3}_*.tex, tables/comparison.{csv,md,tex}
 # logs/ and benchmarks/ under results/{run}/ mirror these paths.
 
+import csv
 import os
+import re
 from pathlib import Path
 
 from snakemake.exceptions import WorkflowError
@@ -383,3 +385,37 @@ def learned_args(wc):
     names = {"learned_classes": "--learned-classes", "classifier_kernel": "--classifier-kernel",
              "classifier_hidden": "--classifier-hidden", "class_assignment": "--class-assignment"}
     return " ".join(f"{flag} {EXT['learned'][key]}" for key, flag in names.items() if key in EXT["learned"])
+
+
+# ---------------------------------------------------------------------------------------------------
+# Evaluations whose checkpoint is final (workflow/chunk.sh, rule ready_evaluations)
+
+_NETWORK_EVAL = re.compile(
+    rf"{re.escape(RESULTS)}/eval/[^/]+/(?P<domain>[^/]+)/(?P<model>[^/]+)/n(?P<ntraj>\d+)/s(?P<seed>\d+)/[^/]+/summary\.csv"
+)
+
+
+def training_finished(run_dir):
+    """Whether the training run in run_dir is complete: best.pt and log.csv exist and the last call in its
+    sessions.csv (docs/training.md) ended "finished". A run that stopped at a deadline ends "paused", and a run
+    in progress "running", although both have a best.pt and a log.csv of the epochs so far."""
+    d = Path(run_dir)
+    if not ((d / "best.pt").is_file() and (d / "log.csv").is_file() and (d / "sessions.csv").is_file()):
+        return False
+    with open(d / "sessions.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    return bool(rows) and rows[-1].get("status") == "finished"
+
+
+def ready_evaluation_targets():
+    """Every evaluation the tables read whose checkpoint is final already: the experts', and those of finished
+    training runs. workflow/chunk.sh builds them before and after its deadline-bound step: inside that step two
+    training jobs keep both cores busy, and the evaluations of a run that finished (seconds each) would wait
+    behind the next training job, possibly until the deadline, leaving their table cells pending."""
+    entries = (aggregate_entries() if PAPER_TABLES else []) + extension_entries()
+    out = []
+    for f in sorted({f for _, files in entries for f in files if f.startswith(f"{RESULTS}/eval/")}):
+        m = _NETWORK_EVAL.fullmatch(f)
+        if m is None or training_finished(model_dir(**m.groupdict())):  # no match: an expert's evaluation
+            out.append(f)
+    return out

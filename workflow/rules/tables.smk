@@ -7,6 +7,14 @@ localrules:
     all,
     inputs,
     pending_tables,
+    ready_evaluations,
+
+
+# Every evaluation whose checkpoint is final (ready_evaluation_targets(), common.smk): workflow/chunk.sh runs it
+# before and after its deadline-bound step, so that no finished run's table cells wait for a free core.
+rule ready_evaluations:
+    input:
+        lambda wc: ready_evaluation_targets(),
 
 
 rule aggregate_results:
