@@ -8,10 +8,12 @@ committed yet are replaced by placeholders in the copy (a dry run only needs the
 from __future__ import annotations
 
 import copy
+import os
 import re
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import jsonschema
@@ -209,6 +211,36 @@ def test_map_source_selects_table3s_grids(workdir):
         assert f"--spec maps/radish/{name}.json" in both
         assert f"table=table3,domain={name}_s,agent=qmdpnet" in both
     assert "hospital_authors" not in both
+
+
+@pytest.mark.slow
+def test_ready_evaluations_are_those_of_finished_runs(workdir, tmp_path):
+    """Rule ready_evaluations (workflow/chunk.sh's steps 3 and 5): the experts' evaluations and those of the runs
+    whose sessions.csv ends "finished"; a paused run or one in progress (both have best.pt and log.csv) adds none,
+    and no training job is planned."""
+    d = tmp_path / "wf"
+    shutil.copytree(workdir, d, ignore=shutil.ignore_patterns(".snakemake", "results"))
+    old = time.time() - 3600
+    header = "started,commit,cpu,threads,device,torch,epoch_start,epoch_end,wall_seconds,status\n"
+    for seed, statuses in ((0, ["paused", "finished"]), (1, ["finished", "paused"]), (2, ["paused", "running"])):
+        data = d / f"results/paper/data/grid10_d/train_n10000_s{seed}.npz"
+        data.parent.mkdir(parents=True, exist_ok=True)
+        data.write_bytes(b"")
+        os.utime(data, (old, old))  # older than the run: the mtime rule reruns no training
+        run = d / f"results/paper/models/grid10_d/qmdpnet/n10000/s{seed}"
+        (run / "snapshots").mkdir(parents=True)
+        for name in ("best.pt", "log.csv"):
+            (run / name).write_bytes(b"")
+        (run / "sessions.csv").write_text(header + "".join(
+            f"2026-12-17T00:00:0{i}Z,abc,cpu,1,cpu,2.13.0,0,{i},1.0,{st}\n" for i, st in enumerate(statuses)))
+    res = snakemake(d, "-n", "-p", "ready_evaluations", "--rerun-triggers", "mtime")
+    counts = job_counts(res.stdout)
+    # grid10_d QMDP-Net seed 0: Table 1 converged + snapshot, Table 3 on the three D maps; the five experts
+    assert counts["evaluate_policy"] == 5 and counts["evaluate_expert"] == 5
+    assert "train_policy" not in counts and "generate_dataset" not in counts
+    assert "eval/grid10_d/grid10_d/qmdpnet/n10000/s0/best/summary.csv" in res.stdout
+    assert "eval/hospital_d/grid10_d/qmdpnet/n10000/s0/best/summary.csv" in res.stdout
+    assert "qmdpnet/n10000/s1/" not in res.stdout and "qmdpnet/n10000/s2/" not in res.stdout
 
 
 @pytest.mark.slow
