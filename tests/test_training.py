@@ -6,6 +6,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -459,6 +460,25 @@ def test_cli_run_reproducible_from_saved_config(dataset, tmp_path, capsys):
     assert cli_main(args[:-5] + ["--seed", "6", "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "different configuration" in err and "seed" in err
+
+
+def test_directory_without_a_completed_epoch_takes_a_new_configuration(dataset, tmp_path, capsys):
+    """A chunk's job started at its deadline leaves config.json and a 0-epoch sessions.csv row and nothing else;
+    a later call with another configuration (e.g. a changed seed) starts the run there instead of refusing."""
+    out = tmp_path / "run"
+    args = ["train", "--data", str(dataset), "--model", "qmdpnet", "--out-dir", str(out), "--max-epochs", "2",
+            "--hidden", "8", "--k", "3", "--batch-size", "8", "--threads", "1", "--device", "cpu", "--no-progress"]
+    assert cli_main(args + ["--seed", "1"]) == 0
+    for rel in ("best.pt", "log.csv", "resume", "snapshots"):  # what a stop before the first epoch leaves behind
+        shutil.rmtree(out / rel) if (out / rel).is_dir() else (out / rel).unlink()
+    assert cli_main(args + ["--seed", "2"]) == 0
+    assert json.loads((out / "config.json").read_text())["train"]["seed"] == 2
+    rows = list(csv.DictReader(open(out / "sessions.csv")))
+    assert len(rows) == 1 and rows[0]["epoch_start"] == "0" and rows[0]["status"] == "finished"
+    # once an epoch has completed, another configuration is refused again
+    capsys.readouterr()
+    assert cli_main(args + ["--seed", "3"]) == 2
+    assert "different configuration" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("case", ["missing", "not_npz", "no_key", "meta", "v2_on_binary", "v2_meta_binary",

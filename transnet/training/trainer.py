@@ -141,12 +141,20 @@ class Trainer:
         valid_idx = valid_idx[self.data.traj_success[valid_idx]]
         self.stages = [self._stage_feed(lim, train_idx, valid_idx) for lim in cfg.curriculum]
         self.record = run_record(cfg, self.model_config, self.data_sha256, runtime, str(self.device))
+        # A directory whose calls all stopped before their first epoch (a chunk's job started at its deadline)
+        # holds no run yet: its config.json and sessions.csv are replaced. One with a completed epoch is kept.
+        self._untrained_other_config = False
         if (self.out / "config.json").is_file():
             old = read_run_record(self.out / "config.json")
             diff = first_difference(identity(old), identity(self.record))
-            if diff:
+            if diff and not self._untrained():
                 raise TransnetError(f"{self.out}: holds a run with a different configuration ({diff}); "
                                     "use a fresh --out-dir")
+            self._untrained_other_config = bool(diff)
+
+    def _untrained(self) -> bool:
+        """No epoch of the run in ``out`` has completed: no resume state and no published output."""
+        return not any((self.out / rel).exists() for rel in ("resume/state.pt", "best.pt", "log.csv"))
 
     def _stage_feed(self, lim: int, train_idx: np.ndarray, valid_idx: np.ndarray) -> StageFeed:
         cfg, data = self.cfg, self.data
@@ -260,6 +268,8 @@ class Trainer:
         self._remove_stale_temporaries()
         (self.out / "snapshots").mkdir(exist_ok=True)  # exists even before the first snapshot (Snakemake output)
         if state is None:
+            if self._untrained_other_config:  # its 0-epoch calls were of another configuration
+                (self.out / "sessions.csv").unlink(missing_ok=True)
             atomic_write_json(self.out / "config.json", self.record)
         else:
             self._republish(state)
