@@ -10,7 +10,8 @@ keeps the epochs it completed. Columns (``SESSION_COLUMNS``):
 (the session's wall clock, checkpoint writing included), ``status`` (``running`` while it trains or if it
 was killed, ``paused`` when stopped by a deadline or ``--stop-after-epochs``, ``finished``).
 
-The file is a record, not an input: nothing reads it back except to append.
+The file is a record. Besides ``train`` appending to it, only the workflow reads it back: the status of the last
+row (``last_status``) tells rule ``ready_evaluations`` (workflow/rules/common.smk) which runs have finished.
 """
 
 from __future__ import annotations
@@ -52,23 +53,32 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine() or "unknown"
 
 
+def read_sessions(path: str | Path) -> list[dict]:
+    """The rows of a sessions.csv; [] when it is missing or damaged (a record only: never an error)."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    try:
+        return [r for r in csv.DictReader(io.StringIO(path.read_text())) if set(r) == set(SESSION_COLUMNS)]
+    except (OSError, csv.Error, UnicodeDecodeError):
+        return []
+
+
+def last_status(path: str | Path) -> str | None:
+    """``status`` of the last session in a sessions.csv (running | paused | finished), None without one."""
+    rows = read_sessions(path)
+    return rows[-1]["status"] if rows else None
+
+
 class SessionLog:
     """Appends this session's row to ``path`` and keeps it current."""
 
     def __init__(self, path: str | Path, threads: int, device: str, torch_version: str, epoch_start: int):
         self.path = Path(path)
-        self.rows = self._read()
+        self.rows = read_sessions(self.path)  # a damaged record is replaced
         self.row = {"started": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"), "commit": git_commit(),
                     "cpu": cpu_model(), "threads": threads, "device": device, "torch": torch_version,
                     "epoch_start": epoch_start, "epoch_end": epoch_start, "wall_seconds": "0.0", "status": "running"}
-
-    def _read(self) -> list[dict]:
-        if not self.path.is_file():
-            return []
-        try:
-            return [r for r in csv.DictReader(io.StringIO(self.path.read_text())) if set(r) == set(SESSION_COLUMNS)]
-        except (OSError, csv.Error, UnicodeDecodeError):
-            return []  # a record only: a damaged one is replaced, never an error
 
     def update(self, epoch_end: int, wall_seconds: float, status: str = "running") -> None:
         self.row.update(epoch_end=epoch_end, wall_seconds=f"{wall_seconds:.1f}", status=status)

@@ -9,7 +9,6 @@
 #   tables/results.csv, tables/table{1,2,3}_*.tex, tables/comparison.{csv,md,tex}
 # logs/ and benchmarks/ under results/{run}/ mirror these paths.
 
-import csv
 import os
 import re
 from pathlib import Path
@@ -399,12 +398,10 @@ def training_finished(run_dir):
     """Whether the training run in run_dir is complete: best.pt and log.csv exist and the last call in its
     sessions.csv (docs/training.md) ended "finished". A run that stopped at a deadline ends "paused", and a run
     in progress "running", although both have a best.pt and a log.csv of the epochs so far."""
+    from transnet.training.sessions import last_status
+
     d = Path(run_dir)
-    if not ((d / "best.pt").is_file() and (d / "log.csv").is_file() and (d / "sessions.csv").is_file()):
-        return False
-    with open(d / "sessions.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    return bool(rows) and rows[-1].get("status") == "finished"
+    return (d / "best.pt").is_file() and (d / "log.csv").is_file() and last_status(d / "sessions.csv") == "finished"
 
 
 def ready_evaluation_targets():
