@@ -85,6 +85,33 @@ def test_fused_value_iteration_for_any_action_count(num_actions, k):
             torch.testing.assert_close(fused, tensor, rtol=1e-12, atol=1e-12)
 
 
+def test_per_lane_kernels_are_lane_blocked():
+    # value iteration's per-lane loop reads entry [p, j, a*9 + n, l] as lane 8j + l's kernel (action a, tap n)
+    import numpy as np
+
+    from transnet.models import cpu_kernels
+
+    rng = np.random.default_rng(0)
+    table = rng.random((16, 5, 9), dtype=np.float32)
+    classes = rng.integers(0, 16, (7, 24))
+    kern = cpu_kernels.cell_kernels_blocked(table, classes)
+    assert kern.shape == (7, 3, 45, 8) and kern.dtype == np.float32
+    want = table[classes].reshape(7, 3, 8, 45).transpose(0, 1, 3, 2)
+    assert np.array_equal(kern, want)
+
+
+def test_only_value_iteration_forward_contracts_multiply_adds():
+    # FMA contraction is the one fast-math flag, and only on value iteration's A = 5 forward (docs/models.md)
+    from numba.core.registry import CPUDispatcher
+
+    from transnet.models import cpu_kernels
+
+    contracted = {name for name, v in vars(cpu_kernels).items()
+                  if isinstance(v, CPUDispatcher) and v.targetoptions.get("fastmath")}
+    assert contracted == {"_vi5_lane_max", "_vi5_lane_q", "_vi5_shared_max", "_vi5_shared_q"}
+    assert all(set(getattr(cpu_kernels, name).targetoptions["fastmath"]) == {"contract"} for name in contracted)
+
+
 def test_fused_value_iteration_is_bitwise_repeatable():
     g = torch.Generator().manual_seed(0)
     reward = torch.randn(8, 5, 7, 7, generator=g).requires_grad_()

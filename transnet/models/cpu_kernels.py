@@ -18,8 +18,8 @@ their autograd nodes, not by arithmetic: fused, a training step takes about half
 Layout is cell-major: (..., P, B) with the batch lane b innermost, so LLVM vectorises every lane loop;
 those loops have no branches (a fused loop with the max inside does not vectorise and is ~10x slower).
 Out-of-grid taps read a zero row P; ``nb`` (9, P) int64 is ``transition.neighbour_index`` (P = outside).
-In value iteration TransNet's per-cell kernels are materialised (``cell_kernels``, (P, A, 9, B), or
-(P, A, 9, 1) when the whole batch has one map) and streamed in cell order, since each is used K times:
+In value iteration TransNet's per-cell kernels are materialised (``cell_kernels_blocked``, lane-blocked
+(P, B/8, A*9, 8), or ``cell_kernels`` (P, A, 9, 1) when the whole batch has one map) and streamed in cell order, since each is used K times:
 gathering a lane's kernel from the small table inside the loop is ~3x slower. With A = 5 (both networks)
 one pass over a cell's lanes computes all five actions from the same nine loaded neighbour values and
 keeps the max and first argmax in registers (``_vi5_*``); other A take a pass per action, then the max.
@@ -30,8 +30,9 @@ run-time overlap tests, each about as much as the arithmetic of 100 lanes. The f
 once, so it gathers them from the table instead (materialising them only adds memory traffic, ~90 MB a
 step on the Hospital map).
 
-Determinism: sequential loops compiled without fast-math, so the same inputs give the same bits on a
-given machine. Sums run in a fixed order, not the tensor path's (GEMMs, pairwise sums): the two agree to
+Determinism: sequential loops compiled without fast-math (value iteration's A = 5 forward with one exception,
+``contract``: a multiply and the add after it may become one FMA), so the same inputs give the same bits on
+a given machine. Sums run in a fixed order, not the tensor path's (GEMMs, pairwise sums): the two agree to
 rounding, not bitwise. Ties go to the first maximal action (``torch.max(dim)``); a NaN Q value
 propagates to V (``torch.amax``).
 """
@@ -47,7 +48,7 @@ def _with_noalias(flags):
     return flags
 
 
-def kernel(func, cache: bool = True):
+def kernel(func=None, *, cache: bool = True, contract: bool = False):
     """``numba.njit(cache=True, nogil=True)``, and LLVM ``noalias`` on the function's array arguments.
 
     Without ``noalias`` LLVM must assume that any two array arguments may overlap, so before each vectorised
@@ -59,8 +60,16 @@ def kernel(func, cache: bool = True):
     (distinct rows of one array are fine). numba exposes ``noalias`` as a compiler flag, not as an ``njit``
     option, so it is set through the dispatcher's flag hook; without that hook (another numba) the kernels are
     compiled as plain ``njit``, correct and slower (``tests/test_kernels.py`` checks that the flag is set).
+
+    ``contract=True`` lets LLVM fuse a multiply and the add that follows it into one FMA (LLVM's ``contract``
+    fast-math flag, nothing else: no reassociation, NaN and infinity semantics kept). Only for value iteration's
+    forward sums, where it saves ~15 % (one instruction instead of two per kernel tap); it changes the last bits
+    (one rounding instead of two), deterministically on a given machine.
     """
-    dispatcher = _numba_njit(cache=cache, nogil=True)(func)
+    if func is None:  # @kernel(contract=True)
+        return lambda f: kernel(f, cache=cache, contract=contract)
+    options = {"fastmath": {"contract"}} if contract else {}
+    dispatcher = _numba_njit(cache=cache, nogil=True, **options)(func)
     compiler = getattr(dispatcher, "_compiler", None)
     if compiler is not None and hasattr(compiler, "_customize_flags"):
         compiler._customize_flags = _with_noalias
@@ -84,11 +93,37 @@ def cell_kernels(table, classes):  # pragma: no cover - compiled
     return kern
 
 
+VI_LANES = 8  # lanes of one lane block of the per-lane kernels (one AVX2 vector of float32)
+
+
+@kernel
+def cell_kernels_blocked(table, classes):  # pragma: no cover - compiled
+    """table (C, A, 9), classes (P, B) with B a multiple of 8 -> (P, B // 8, A*9, 8): the kernel each cell uses
+    for each action, lane-blocked. Entry [p, j, a*9 + n, l] is lane 8j + l's kernel for action a, tap n, so the
+    45 kernels of one vector of 8 lanes are one contiguous 1,440-byte block, at constant offsets from one
+    pointer (value iteration's per-lane loop, ``_vi5_lane_*``)."""
+    num_actions = table.shape[1]
+    cells, batch = classes.shape
+    blocks = batch // 8
+    kern = np.empty((cells, blocks, num_actions * 9, 8), table.dtype)
+    for p in range(cells):
+        cls = classes[p]
+        for j in range(blocks):
+            out = kern[p, j]
+            for l in range(8):
+                src = table[cls[8 * j + l]]
+                for a in range(num_actions):
+                    for n in range(9):
+                        out[a * 9 + n, l] = src[a, n]
+    return kern
+
+
 @kernel
 def _vi_forward5(reward, kern, nb, k, values, best, q_out):  # pragma: no cover - compiled
     """``vi_forward`` for A = 5 (both networks): per cell one pass over the lanes computes the 5 actions' Q
     from the same 9 neighbour values and keeps their max and first argmax in registers, instead of a pass
-    per action and a pass for the max. Same sums in the same order as ``_vi_forward_any``, so the same bits.
+    per action and a pass for the max. Same sums in the same order as ``_vi_forward_any``; compiled with FMA
+    contraction (``kernel(contract=True)``), so not the same bits: they agree to rounding.
     ``best`` needs at least one row (a scratch row when not kept).
 
     One kernel call per iteration (``_vi5_*``), which indexes its arrays in full with each cell's rows hoisted:
@@ -153,7 +188,7 @@ def _vi5_first(reward, dst, arg):  # pragma: no cover - compiled
             arg[p, b] = i
 
 
-@kernel
+@kernel(contract=True)
 def _vi5_shared_max(src, nbt, reward, kern, dst, arg):  # pragma: no cover - compiled
     """One iteration of ``_vi_forward5`` over all cells: V_it and its first maximal action, kernels shared by the lanes (kern (P or 1, A, 9, 1))."""
     cells, batch = reward.shape[1], reward.shape[2]
@@ -180,7 +215,7 @@ def _vi5_shared_max(src, nbt, reward, kern, dst, arg):  # pragma: no cover - com
             arg[p, b] = i
 
 
-@kernel
+@kernel(contract=True)
 def _vi5_shared_q(src, nbt, reward, kern, q_out):  # pragma: no cover - compiled
     """One iteration of ``_vi_forward5`` over all cells: Q_K, kernels shared by the lanes (kern (P or 1, A, 9, 1))."""
     cells, batch = reward.shape[1], reward.shape[2]
@@ -204,50 +239,68 @@ def _vi5_shared_q(src, nbt, reward, kern, q_out):  # pragma: no cover - compiled
             q_out[4, p, b] = reward[4, p, b] + k40 * x0 + k41 * x1 + k42 * x2 + k43 * x3 + k44 * x4 + k45 * x5 + k46 * x6 + k47 * x7 + k48 * x8
 
 
-@kernel
+@kernel(contract=True)
 def _vi5_lane_max(src, nbt, reward, kern, dst, arg):  # pragma: no cover - compiled
-    """One iteration of ``_vi_forward5`` over all cells: V_it and its first maximal action, per-lane kernels (kern (P, A, 9, B))."""
+    """One iteration of ``_vi_forward5`` over all cells: V_it and its first maximal action, per-lane kernels
+    (kern (P, B/8, A*9, 8), ``cell_kernels_blocked``).
+
+    Lane-blocked and flat-indexed so that the 45 kernel loads of a vector are at constant offsets from one
+    pointer: over (P, A, 9, B) rows, whose stride is known at run time only, LLVM walked a chain of 44 pointer
+    additions per vector. ~15 % faster; the same sums in the same order."""
     cells, batch = reward.shape[1], reward.shape[2]
+    blocks = batch // 8
+    kf = kern.reshape(kern.size)  # flat: a lane block's 45 kernels at constant offsets from u
     for p in range(cells):
         n0, n1, n2, n3, n4, n5, n6, n7, n8 = (nbt[p, 0], nbt[p, 1], nbt[p, 2], nbt[p, 3], nbt[p, 4], nbt[p, 5],
                                               nbt[p, 6], nbt[p, 7], nbt[p, 8])
-        for b in range(batch):
-            x0, x1, x2, x3, x4, x5, x6, x7, x8 = (src[n0, b], src[n1, b], src[n2, b], src[n3, b], src[n4, b], src[n5, b],
-                                                  src[n6, b], src[n7, b], src[n8, b])
-            q0 = reward[0, p, b] + kern[p, 0, 0, b] * x0 + kern[p, 0, 1, b] * x1 + kern[p, 0, 2, b] * x2 + kern[p, 0, 3, b] * x3 + kern[p, 0, 4, b] * x4 + kern[p, 0, 5, b] * x5 + kern[p, 0, 6, b] * x6 + kern[p, 0, 7, b] * x7 + kern[p, 0, 8, b] * x8
-            q1 = reward[1, p, b] + kern[p, 1, 0, b] * x0 + kern[p, 1, 1, b] * x1 + kern[p, 1, 2, b] * x2 + kern[p, 1, 3, b] * x3 + kern[p, 1, 4, b] * x4 + kern[p, 1, 5, b] * x5 + kern[p, 1, 6, b] * x6 + kern[p, 1, 7, b] * x7 + kern[p, 1, 8, b] * x8
-            q2 = reward[2, p, b] + kern[p, 2, 0, b] * x0 + kern[p, 2, 1, b] * x1 + kern[p, 2, 2, b] * x2 + kern[p, 2, 3, b] * x3 + kern[p, 2, 4, b] * x4 + kern[p, 2, 5, b] * x5 + kern[p, 2, 6, b] * x6 + kern[p, 2, 7, b] * x7 + kern[p, 2, 8, b] * x8
-            q3 = reward[3, p, b] + kern[p, 3, 0, b] * x0 + kern[p, 3, 1, b] * x1 + kern[p, 3, 2, b] * x2 + kern[p, 3, 3, b] * x3 + kern[p, 3, 4, b] * x4 + kern[p, 3, 5, b] * x5 + kern[p, 3, 6, b] * x6 + kern[p, 3, 7, b] * x7 + kern[p, 3, 8, b] * x8
-            q4 = reward[4, p, b] + kern[p, 4, 0, b] * x0 + kern[p, 4, 1, b] * x1 + kern[p, 4, 2, b] * x2 + kern[p, 4, 3, b] * x3 + kern[p, 4, 4, b] * x4 + kern[p, 4, 5, b] * x5 + kern[p, 4, 6, b] * x6 + kern[p, 4, 7, b] * x7 + kern[p, 4, 8, b] * x8
-            m, i = _first_max5(q0, q1, q2, q3, q4)
-            dst[p, b] = m
-            arg[p, b] = i
+        for j in range(blocks):
+            base = np.uint64((p * blocks + j) * 360)  # unsigned: no negative-index wraparound test per load
+            for l in range(8):  # a literal trip count: one vector, no remainder
+                b = 8 * j + l
+                u = base + np.uint64(l)
+                x0, x1, x2, x3, x4, x5, x6, x7, x8 = (src[n0, b], src[n1, b], src[n2, b], src[n3, b], src[n4, b],
+                                                      src[n5, b], src[n6, b], src[n7, b], src[n8, b])
+                q0 = reward[0, p, b] + kf[u + np.uint64(0)] * x0 + kf[u + np.uint64(8)] * x1 + kf[u + np.uint64(16)] * x2 + kf[u + np.uint64(24)] * x3 + kf[u + np.uint64(32)] * x4 + kf[u + np.uint64(40)] * x5 + kf[u + np.uint64(48)] * x6 + kf[u + np.uint64(56)] * x7 + kf[u + np.uint64(64)] * x8
+                q1 = reward[1, p, b] + kf[u + np.uint64(72)] * x0 + kf[u + np.uint64(80)] * x1 + kf[u + np.uint64(88)] * x2 + kf[u + np.uint64(96)] * x3 + kf[u + np.uint64(104)] * x4 + kf[u + np.uint64(112)] * x5 + kf[u + np.uint64(120)] * x6 + kf[u + np.uint64(128)] * x7 + kf[u + np.uint64(136)] * x8
+                q2 = reward[2, p, b] + kf[u + np.uint64(144)] * x0 + kf[u + np.uint64(152)] * x1 + kf[u + np.uint64(160)] * x2 + kf[u + np.uint64(168)] * x3 + kf[u + np.uint64(176)] * x4 + kf[u + np.uint64(184)] * x5 + kf[u + np.uint64(192)] * x6 + kf[u + np.uint64(200)] * x7 + kf[u + np.uint64(208)] * x8
+                q3 = reward[3, p, b] + kf[u + np.uint64(216)] * x0 + kf[u + np.uint64(224)] * x1 + kf[u + np.uint64(232)] * x2 + kf[u + np.uint64(240)] * x3 + kf[u + np.uint64(248)] * x4 + kf[u + np.uint64(256)] * x5 + kf[u + np.uint64(264)] * x6 + kf[u + np.uint64(272)] * x7 + kf[u + np.uint64(280)] * x8
+                q4 = reward[4, p, b] + kf[u + np.uint64(288)] * x0 + kf[u + np.uint64(296)] * x1 + kf[u + np.uint64(304)] * x2 + kf[u + np.uint64(312)] * x3 + kf[u + np.uint64(320)] * x4 + kf[u + np.uint64(328)] * x5 + kf[u + np.uint64(336)] * x6 + kf[u + np.uint64(344)] * x7 + kf[u + np.uint64(352)] * x8
+                m, i = _first_max5(q0, q1, q2, q3, q4)
+                dst[p, b] = m
+                arg[p, b] = i
 
 
-@kernel
+@kernel(contract=True)
 def _vi5_lane_q(src, nbt, reward, kern, q_out):  # pragma: no cover - compiled
-    """One iteration of ``_vi_forward5`` over all cells: Q_K, per-lane kernels (kern (P, A, 9, B))."""
+    """One iteration of ``_vi_forward5`` over all cells: Q_K, per-lane kernels (kern (P, B/8, A*9, 8))."""
     cells, batch = reward.shape[1], reward.shape[2]
+    blocks = batch // 8
+    kf = kern.reshape(kern.size)  # flat: a lane block's 45 kernels at constant offsets from u
     for p in range(cells):
         n0, n1, n2, n3, n4, n5, n6, n7, n8 = (nbt[p, 0], nbt[p, 1], nbt[p, 2], nbt[p, 3], nbt[p, 4], nbt[p, 5],
                                               nbt[p, 6], nbt[p, 7], nbt[p, 8])
-        for b in range(batch):
-            x0, x1, x2, x3, x4, x5, x6, x7, x8 = (src[n0, b], src[n1, b], src[n2, b], src[n3, b], src[n4, b], src[n5, b],
-                                                  src[n6, b], src[n7, b], src[n8, b])
-            q_out[0, p, b] = reward[0, p, b] + kern[p, 0, 0, b] * x0 + kern[p, 0, 1, b] * x1 + kern[p, 0, 2, b] * x2 + kern[p, 0, 3, b] * x3 + kern[p, 0, 4, b] * x4 + kern[p, 0, 5, b] * x5 + kern[p, 0, 6, b] * x6 + kern[p, 0, 7, b] * x7 + kern[p, 0, 8, b] * x8
-            q_out[1, p, b] = reward[1, p, b] + kern[p, 1, 0, b] * x0 + kern[p, 1, 1, b] * x1 + kern[p, 1, 2, b] * x2 + kern[p, 1, 3, b] * x3 + kern[p, 1, 4, b] * x4 + kern[p, 1, 5, b] * x5 + kern[p, 1, 6, b] * x6 + kern[p, 1, 7, b] * x7 + kern[p, 1, 8, b] * x8
-            q_out[2, p, b] = reward[2, p, b] + kern[p, 2, 0, b] * x0 + kern[p, 2, 1, b] * x1 + kern[p, 2, 2, b] * x2 + kern[p, 2, 3, b] * x3 + kern[p, 2, 4, b] * x4 + kern[p, 2, 5, b] * x5 + kern[p, 2, 6, b] * x6 + kern[p, 2, 7, b] * x7 + kern[p, 2, 8, b] * x8
-            q_out[3, p, b] = reward[3, p, b] + kern[p, 3, 0, b] * x0 + kern[p, 3, 1, b] * x1 + kern[p, 3, 2, b] * x2 + kern[p, 3, 3, b] * x3 + kern[p, 3, 4, b] * x4 + kern[p, 3, 5, b] * x5 + kern[p, 3, 6, b] * x6 + kern[p, 3, 7, b] * x7 + kern[p, 3, 8, b] * x8
-            q_out[4, p, b] = reward[4, p, b] + kern[p, 4, 0, b] * x0 + kern[p, 4, 1, b] * x1 + kern[p, 4, 2, b] * x2 + kern[p, 4, 3, b] * x3 + kern[p, 4, 4, b] * x4 + kern[p, 4, 5, b] * x5 + kern[p, 4, 6, b] * x6 + kern[p, 4, 7, b] * x7 + kern[p, 4, 8, b] * x8
+        for j in range(blocks):
+            base = np.uint64((p * blocks + j) * 360)  # unsigned: no negative-index wraparound test per load
+            for l in range(8):  # a literal trip count: one vector, no remainder
+                b = 8 * j + l
+                u = base + np.uint64(l)
+                x0, x1, x2, x3, x4, x5, x6, x7, x8 = (src[n0, b], src[n1, b], src[n2, b], src[n3, b], src[n4, b],
+                                                      src[n5, b], src[n6, b], src[n7, b], src[n8, b])
+                q_out[0, p, b] = reward[0, p, b] + kf[u + np.uint64(0)] * x0 + kf[u + np.uint64(8)] * x1 + kf[u + np.uint64(16)] * x2 + kf[u + np.uint64(24)] * x3 + kf[u + np.uint64(32)] * x4 + kf[u + np.uint64(40)] * x5 + kf[u + np.uint64(48)] * x6 + kf[u + np.uint64(56)] * x7 + kf[u + np.uint64(64)] * x8
+                q_out[1, p, b] = reward[1, p, b] + kf[u + np.uint64(72)] * x0 + kf[u + np.uint64(80)] * x1 + kf[u + np.uint64(88)] * x2 + kf[u + np.uint64(96)] * x3 + kf[u + np.uint64(104)] * x4 + kf[u + np.uint64(112)] * x5 + kf[u + np.uint64(120)] * x6 + kf[u + np.uint64(128)] * x7 + kf[u + np.uint64(136)] * x8
+                q_out[2, p, b] = reward[2, p, b] + kf[u + np.uint64(144)] * x0 + kf[u + np.uint64(152)] * x1 + kf[u + np.uint64(160)] * x2 + kf[u + np.uint64(168)] * x3 + kf[u + np.uint64(176)] * x4 + kf[u + np.uint64(184)] * x5 + kf[u + np.uint64(192)] * x6 + kf[u + np.uint64(200)] * x7 + kf[u + np.uint64(208)] * x8
+                q_out[3, p, b] = reward[3, p, b] + kf[u + np.uint64(216)] * x0 + kf[u + np.uint64(224)] * x1 + kf[u + np.uint64(232)] * x2 + kf[u + np.uint64(240)] * x3 + kf[u + np.uint64(248)] * x4 + kf[u + np.uint64(256)] * x5 + kf[u + np.uint64(264)] * x6 + kf[u + np.uint64(272)] * x7 + kf[u + np.uint64(280)] * x8
+                q_out[4, p, b] = reward[4, p, b] + kf[u + np.uint64(288)] * x0 + kf[u + np.uint64(296)] * x1 + kf[u + np.uint64(304)] * x2 + kf[u + np.uint64(312)] * x3 + kf[u + np.uint64(320)] * x4 + kf[u + np.uint64(328)] * x5 + kf[u + np.uint64(336)] * x6 + kf[u + np.uint64(344)] * x7 + kf[u + np.uint64(352)] * x8
 
 
 @kernel
 def vi_forward(reward, kern, nb, k, values, best, q_out):  # pragma: no cover - compiled
     """Q_K into ``q_out`` (A, P, B), and V_it into values[it % len(values)] for it = 1..K-1 (pass K rows to
     keep them all, 2 to ping-pong), the first maximal action into best[(it - 1) % len(best)] (pass K-1 rows to
-    keep them all, one scratch row otherwise). ``kern`` (P or 1, A, 9, B or 1): the kernels, per cell and
-    lane, broadcast where a dimension is 1 (QMDP-Net: (1, A, 9, 1); TransNet on one map for the whole batch:
-    (P, A, 9, 1), which needs no per-lane loads).
+    keep them all, one scratch row otherwise). ``kern``: per cell and lane, lane-blocked (P, B/8, A*9, 8) from
+    ``cell_kernels_blocked`` (B a multiple of 8), or shared by the lanes (P or 1, A, 9, 1), broadcast where the
+    first dimension is 1 (QMDP-Net: (1, A, 9, 1); TransNet on one map for the whole batch: (P, A, 9, 1), which
+    needs no per-lane loads). Its last dimension tells the two apart.
     """
     if reward.shape[0] == 5:  # both networks: the fused pass
         _vi_forward5(reward, kern, nb, k, values, best, q_out)
@@ -278,12 +331,15 @@ def _vi_forward_any(reward, kern, nb, k, values, best, q_out):  # pragma: no cov
                 if it == 1:  # V_0 = 0: Q_1 = R
                     for b in range(batch):
                         qa[b] = rew[b]
-                elif per_lane:
-                    ka = kern[p, a]
-                    t0, t1, t2, t3, t4, t5, t6, t7, t8 = (ka[0], ka[1], ka[2], ka[3], ka[4], ka[5], ka[6], ka[7], ka[8])
-                    for b in range(batch):
-                        qa[b] = (rew[b] + t0[b] * s0[b] + t1[b] * s1[b] + t2[b] * s2[b] + t3[b] * s3[b]
-                                 + t4[b] * s4[b] + t5[b] * s5[b] + t6[b] * s6[b] + t7[b] * s7[b] + t8[b] * s8[b])
+                elif per_lane:  # kern (P, B/8, A*9, 8), lane-blocked
+                    t = a * 9
+                    for j in range(batch // 8):
+                        kb = kern[p, j]
+                        for l in range(8):
+                            b = 8 * j + l
+                            qa[b] = (rew[b] + kb[t, l] * s0[b] + kb[t + 1, l] * s1[b] + kb[t + 2, l] * s2[b]
+                                     + kb[t + 3, l] * s3[b] + kb[t + 4, l] * s4[b] + kb[t + 5, l] * s5[b]
+                                     + kb[t + 6, l] * s6[b] + kb[t + 7, l] * s7[b] + kb[t + 8, l] * s8[b])
                 else:
                     ka = kern[p if per_cell else 0, a]
                     k0, k1, k2, k3, k4, k5, k6, k7, k8 = (ka[0, 0], ka[1, 0], ka[2, 0], ka[3, 0], ka[4, 0], ka[5, 0],
@@ -399,10 +455,12 @@ def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, gra
             g_row = grad_q[a, p]
             for n in range(9):
                 d_row = dv[nb[n, p]]
-                if per_lane:
-                    k_row = kern[p, a, n]
-                    for b in range(batch):
-                        d_row[b] += k_row[b] * g_row[b]
+                if per_lane:  # kern (P, B/8, A*9, 8), lane-blocked
+                    t = a * 9 + n
+                    for j in range(batch // 8):
+                        kb = kern[p, j]
+                        for l in range(8):
+                            d_row[8 * j + l] += kb[t, l] * g_row[8 * j + l]
                 else:
                     kn = kern[p if per_cell else 0, a, n, 0]
                     for b in range(batch):

@@ -26,7 +26,8 @@ the tensor half of ``_ValueIteration.backward``; any device) and, on CPU, the fu
 ``cpu_kernels.vi_forward/vi_backward`` (~4x faster at B = 100, 10x10, K = 30; they keep the same values and
 first maximal actions, as int8, for the backward).
 
-Determinism: exact same bits on CPU for the same inputs. On CUDA the gradient sums use
+Determinism: exact same bits on CPU for the same inputs on a given machine (the fused forward's FMAs, where the
+CPU has them, are part of its code, not of the run). On CUDA the gradient sums use
 ``index_add_`` / ``scatter_add_`` (atomic adds), so the last bits of gradients may vary between runs.
 """
 
@@ -100,7 +101,7 @@ def _iterate(reward, flat, kernels, cells, batch, neigh_idx, k, keep):
     return q_out, values, first
 
 
-LANE_BLOCK = 8  # float32 lanes of one AVX2 vector
+LANE_BLOCK = 8  # float32 lanes of one AVX2 vector; cpu_kernels.VI_LANES, the per-lane kernels' block
 
 
 def _pad_lanes(x: np.ndarray, lanes: int) -> np.ndarray:
@@ -128,7 +129,7 @@ def _fused_forward(ctx, reward, table, classes, height, width, k, keep):
     elif bool((classes == classes[:, :1]).all()):  # one map for the whole batch (e.g. a realistic map's scenarios)
         kern = kernels.cell_kernels(table_np, np.ascontiguousarray(classes_np[:, :1]))  # (P, A, 9, 1)
     else:
-        kern = kernels.cell_kernels(table_np, classes_np)  # (P, A, 9, lanes)
+        kern = kernels.cell_kernels_blocked(table_np, classes_np)  # (P, lanes/8, A*9, 8)
     values = np.empty((k if keep else 2, cells + 1, lanes), table_np.dtype)
     values[:, cells] = 0  # the out-of-grid row every tap outside the map reads
     values[0] = 0  # V_0 (never read: Q_1 = R)
