@@ -104,6 +104,8 @@ def cell_kernels_blocked(table, classes):  # pragma: no cover - compiled
     pointer (value iteration's per-lane loop, ``_vi5_lane_*``)."""
     num_actions = table.shape[1]
     cells, batch = classes.shape
+    if batch % 8 != 0:
+        raise ValueError("cell_kernels_blocked: the lanes must be padded to a multiple of 8 (value_iteration does)")
     blocks = batch // 8
     kern = np.empty((cells, blocks, num_actions * 9, 8), table.dtype)
     for p in range(cells):
@@ -796,6 +798,28 @@ def class_map(image, max_feature):  # pragma: no cover - compiled
 
 
 @kernel
+def _patch_keys(x, weights, keys):  # pragma: no cover - compiled
+    """keys (B*H*W,) = each cell's patch key sum_{c, n} x[c, cell + offset_n] * weights[c*9 + n] (zero padding),
+    from a zero-padded integer copy of each image, indexed in full: a row view per (image row, channel, tap),
+    as before, cost more than the arithmetic (0.82 -> 0.58 ms for the whole search at 100 x 2 x 10 x 10)."""
+    batch, channels, height, width = x.shape
+    cells = height * width
+    padded = np.zeros((channels, height + 2, width + 2), np.int64)
+    for bi in range(batch):
+        for c in range(channels):
+            for i in range(height):
+                for j in range(width):
+                    padded[c, i + 1, j + 1] = np.int64(x[bi, c, i, j])
+        for i in range(height):
+            for j in range(width):
+                key = np.int64(0)
+                for c in range(channels):
+                    for n in range(9):
+                        key += padded[c, i + n // 3, j + n % 3] * weights[c * 9 + n]
+                keys[bi * cells + i * width + j] = key
+
+
+@kernel
 def distinct_patch_rows(x):  # pragma: no cover - compiled
     """x (B, C, H, W) -> (ok, patches (U, C*9), inverse (B, H*W)) as ``patches.distinct_patches``: the
     distinct zero-padded 3x3 patches, sorted by their key (digits in base max+1, column c*9 + n the
@@ -815,24 +839,8 @@ def distinct_patch_rows(x):  # pragma: no cover - compiled
     weights[0] = 1
     for j in range(1, columns):
         weights[j] = weights[j - 1] * base
-    # each cell's key, one image row at a time from a zero-padded integer copy of the image (no bounds tests in
-    # the lane loop, so it vectorises: ~2x faster than adding each tap's shifted plane with bounds)
     keys = np.empty(batch * cells, np.int64)
-    padded = np.zeros((channels, height + 2, width + 2), np.int64)
-    row = np.empty(width, np.int64)
-    for bi in range(batch):
-        for c in range(channels):
-            for i in range(height):
-                for j in range(width):
-                    padded[c, i + 1, j + 1] = np.int64(x[bi, c, i, j])
-        for i in range(height):
-            row[:] = 0
-            for c in range(channels):
-                for n in range(9):
-                    src, w = padded[c, i + n // 3], weights[c * 9 + n]
-                    for j in range(width):
-                        row[j] += src[j + n % 3] * w
-            keys[bi * cells + i * width:bi * cells + (i + 1) * width] = row
+    _patch_keys(x, weights, keys)
     # distinct keys by open addressing (multiplicative hash), then sorted
     size = 2
     while size < 2 * keys.size:
