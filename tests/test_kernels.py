@@ -98,6 +98,8 @@ def test_per_lane_kernels_are_lane_blocked():
     assert kern.shape == (7, 3, 45, 8) and kern.dtype == np.float32
     want = table[classes].reshape(7, 3, 8, 45).transpose(0, 1, 3, 2)
     assert np.array_equal(kern, want)
+    with pytest.raises(ValueError, match="multiple of 8"):  # value_iteration pads the lanes; nothing else may skip it
+        cpu_kernels.cell_kernels_blocked(table, classes[:, :5])
 
 
 def test_only_value_iteration_forward_contracts_multiply_adds():
