@@ -93,9 +93,6 @@ def cell_kernels(table, classes):  # pragma: no cover - compiled
     return kern
 
 
-VI_LANES = 8  # lanes of one lane block of the per-lane kernels (one AVX2 vector of float32)
-
-
 @kernel
 def cell_kernels_blocked(table, classes):  # pragma: no cover - compiled
     """table (C, A, 9), classes (P, B) with B a multiple of 8 -> (P, B // 8, A*9, 8): the kernel each cell uses

@@ -101,7 +101,7 @@ def _iterate(reward, flat, kernels, cells, batch, neigh_idx, k, keep):
     return q_out, values, first
 
 
-LANE_BLOCK = 8  # float32 lanes of one AVX2 vector; cpu_kernels.VI_LANES, the per-lane kernels' block
+LANE_BLOCK = 8  # float32 lanes of one AVX2 vector; also the literal 8 of cpu_kernels' lane-blocked per-lane kernels
 
 
 def _pad_lanes(x: np.ndarray, lanes: int) -> np.ndarray:
