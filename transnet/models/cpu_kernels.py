@@ -891,11 +891,22 @@ def gather_columns(src, index, out):  # pragma: no cover - compiled
 @kernel
 def scatter_add_columns(grad, index, out):  # pragma: no cover - compiled
     """out[r, index[x]] += grad[r, x], x ascending (the order of ``index_add_`` on one thread, so the same bits):
-    grad (R, X), index (X,), out (R, U) (added to, pass zeros)."""
-    for r in range(grad.shape[0]):
-        g, o = grad[r], out[r]
-        for x in range(index.shape[0]):
-            o[index[x]] += g[x]
+    grad (R, X), index (X,), out (R, U) (added to, pass zeros).
+
+    Summed into a (U, R) buffer with the rows innermost: neighbouring cells often share a patch (the grid's
+    border, open floor), and row by row each add then waited for the one before it into the same entry (a chain
+    of store-to-load forwarding, ~10 cycles an add); the R rows of one cell are independent and overlap. The
+    same adds in the same order per entry, so the same bits (out zero on entry, as every caller passes it); at
+    training size (X = 10,000 cells, U = 1,064 patches) 675 -> 260 µs for R = 17, 112 -> 75 µs for R = 5."""
+    rows, cols = grad.shape[0], out.shape[1]
+    acc = np.zeros((cols, rows), grad.dtype)
+    for x in range(index.shape[0]):
+        u = index[x]
+        for r in range(rows):
+            acc[u, r] += grad[r, x]
+    for r in range(rows):
+        for u in range(cols):
+            out[r, u] += acc[u, r]
 
 
 # -- observation weighting and policy contraction (the rest of a training step's forward, cell-major) ------
