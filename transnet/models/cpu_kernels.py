@@ -417,6 +417,44 @@ def _vi_backward_iteration(it, k, dv, prev, nbt, best, classes, table, acc_r, ac
 
 
 @kernel
+def _vi5_step_taps(grad_q, kern, taps):  # pragma: no cover - compiled
+    """Step K of ``vi_backward`` with per-lane kernels and A = 5: taps[p, n] = sum_a K_p[a, n] dQ_K(a, p), per lane.
+    kern (P, B/8, 45, 8) and taps (P+1, B/8, 9, 8) lane-blocked and flat (taps: cell P untouched), so every load and
+    store of a vector of 8 lanes is at a constant offset from one pointer (as ``_vi5_lane_*``)."""
+    cells, batch = grad_q.shape[1], grad_q.shape[2]
+    blocks = batch // 8
+    kf = kern.reshape(kern.size)
+    for p in range(cells):
+        for j in range(blocks):
+            base = np.uint64((p * blocks + j) * 360)
+            out = np.uint64((p * blocks + j) * 72)
+            for l in range(8):
+                b = 8 * j + l
+                u, w = base + np.uint64(l), out + np.uint64(l)
+                g0, g1, g2, g3, g4 = grad_q[0, p, b], grad_q[1, p, b], grad_q[2, p, b], grad_q[3, p, b], grad_q[4, p, b]
+                for n in range(9):
+                    o = np.uint64(8 * n)
+                    taps[w + o] = (kf[u + o] * g0 + kf[u + o + np.uint64(72)] * g1 + kf[u + o + np.uint64(144)] * g2
+                                   + kf[u + o + np.uint64(216)] * g3 + kf[u + o + np.uint64(288)] * g4)
+
+
+@kernel
+def _fold_taps(taps, mirt, dv):  # pragma: no cover - compiled
+    """dv[q] = sum_n taps[mirt[q, n], n]: each cell's tap n added to the cell it reaches, gathered at the target (one
+    store per entry instead of nine read-modify-writes). taps (P+1, B/8, 9, 8) with cell P zero, mirt (P, 9) the
+    cell whose tap n reaches q (P if outside the grid), dv (P+1, B) rows 0..P-1 written."""
+    cells, batch = mirt.shape[0], dv.shape[1]
+    for q in range(cells):
+        m0, m1, m2, m3, m4, m5, m6, m7, m8 = (mirt[q, 0], mirt[q, 1], mirt[q, 2], mirt[q, 3], mirt[q, 4], mirt[q, 5],
+                                              mirt[q, 6], mirt[q, 7], mirt[q, 8])
+        for j in range(batch // 8):
+            for l in range(8):
+                dv[q, 8 * j + l] = (taps[m0, j, 0, l] + taps[m1, j, 1, l] + taps[m2, j, 2, l] + taps[m3, j, 3, l]
+                                    + taps[m4, j, 4, l] + taps[m5, j, 5, l] + taps[m6, j, 6, l] + taps[m7, j, 7, l]
+                                    + taps[m8, j, 8, l])
+
+
+@kernel
 def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, grad_table):  # pragma: no cover
     """grad_q (A, P, B) = dL/dQ_K -> grad_reward (A, P, B) (written) and grad_table (C, A, 9) (added to,
     pass zeros). ``values`` (K, P+1, B) and ``best`` (K-1, P, B) as ``vi_forward`` wrote them (all rows
@@ -427,6 +465,11 @@ def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, gra
     the next, so each lane sums them (acc_r, acc_t) while it stays the same, and files the sums when it
     changes (an "event") and once at the end. ``kbest`` holds each lane's kernel for its current action
     and is rewritten at events only.
+
+    Step K with per-lane kernels and A = 5 (TransNet): each cell's nine taps are summed over the actions first
+    (``_vi5_step_taps``) and gathered at the cells they reach (``_fold_taps``), instead of 45 read-modify-write
+    passes per cell with a row view per (action, tap, lane block): 0.49-0.60 ms -> 0.09 ms at B = 104, 10x10
+    (other last bits: the actions are summed before the taps are added).
     """
     num_actions, cells, batch = grad_q.shape
     k = values.shape[0]
@@ -449,8 +492,19 @@ def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, gra
     shared = table.shape[0] == 1  # QMDP-Net
     lane = np.zeros((num_actions if shared else 0, 9, batch), dtype)
     last_v = values[k - 1]
+    taps_first = per_lane and num_actions == 5
+    if taps_first:  # per-lane kernels: each cell's 9 taps summed over the actions, then gathered into dV
+        blocks = batch // 8
+        taps = np.zeros((cells + 1) * blocks * 72, dtype)  # (P+1, B/8, 9, 8) lane-blocked; cell P: zero
+        _vi5_step_taps(grad_q, kern, taps)
+        mirt = np.full((cells, 9), cells, np.int64)  # mirt[q, n]: the cell p with nb(n, p) = q, or P
+        for p in range(cells):
+            for n in range(9):
+                if nbt[p, n] < cells:
+                    mirt[nbt[p, n], n] = p
+        _fold_taps(taps.reshape(cells + 1, blocks, 9, 8), mirt, dv)
     for p in range(cells):
-        for a in range(num_actions):
+        for a in range(0 if taps_first else num_actions):  # else: each (action, tap) added into the reached row
             g_row = grad_q[a, p]
             for n in range(9):
                 d_row = dv[nb[n, p]]
