@@ -439,14 +439,15 @@ def _vi5_step_taps(grad_q, kern, taps):  # pragma: no cover - compiled
 
 
 @kernel
-def _fold_taps(taps, mirt, dv):  # pragma: no cover - compiled
-    """dv[q] = sum_n taps[mirt[q, n], n]: each cell's tap n added to the cell it reaches, gathered at the target (one
-    store per entry instead of nine read-modify-writes). taps (P+1, B/8, 9, 8) with cell P zero, mirt (P, 9) the
-    cell whose tap n reaches q (P if outside the grid), dv (P+1, B) rows 0..P-1 written."""
-    cells, batch = mirt.shape[0], dv.shape[1]
+def _fold_taps(taps, nbm, dv):  # pragma: no cover - compiled
+    """dv[q] = sum_n taps[nbm[n, q], n]: each cell's tap n added to the cell it reaches, gathered at the target (one
+    store per entry instead of nine read-modify-writes). taps (P+1, B/8, 9, 8) with cell P zero, nbm (9, P) the
+    mirrored neighbour index (``transition.neighbour_index(mirrored=True)``: the cell whose tap n reaches q, P if
+    outside the grid), dv (P+1, B) rows 0..P-1 written."""
+    cells, batch = nbm.shape[1], dv.shape[1]
     for q in range(cells):
-        m0, m1, m2, m3, m4, m5, m6, m7, m8 = (mirt[q, 0], mirt[q, 1], mirt[q, 2], mirt[q, 3], mirt[q, 4], mirt[q, 5],
-                                              mirt[q, 6], mirt[q, 7], mirt[q, 8])
+        m0, m1, m2, m3, m4, m5, m6, m7, m8 = (nbm[0, q], nbm[1, q], nbm[2, q], nbm[3, q], nbm[4, q], nbm[5, q],
+                                              nbm[6, q], nbm[7, q], nbm[8, q])
         for j in range(batch // 8):
             for l in range(8):
                 dv[q, 8 * j + l] = (taps[m0, j, 0, l] + taps[m1, j, 1, l] + taps[m2, j, 2, l] + taps[m3, j, 3, l]
@@ -455,9 +456,9 @@ def _fold_taps(taps, mirt, dv):  # pragma: no cover - compiled
 
 
 @kernel
-def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, grad_table):  # pragma: no cover
+def vi_backward(grad_q, table, kern, classes, nb, nbm, values, best, grad_reward, grad_table):  # pragma: no cover
     """grad_q (A, P, B) = dL/dQ_K -> grad_reward (A, P, B) (written) and grad_table (C, A, 9) (added to,
-    pass zeros). ``values`` (K, P+1, B) and ``best`` (K-1, P, B) as ``vi_forward`` wrote them (all rows
+    pass zeros). ``nb`` and ``nbm`` (9, P): ``transition.neighbour_index``, plain and mirrored. ``values`` (K, P+1, B) and ``best`` (K-1, P, B) as ``vi_forward`` wrote them (all rows
     kept); ``kern`` and ``classes`` as given to it (classes all 0 for QMDP-Net).
 
     For k < K, dQ_k = onehot(best_k) dV_k, so dV_{k-1} = fold(K_{best_k} dV_k) and a lane's R and table
@@ -497,12 +498,7 @@ def vi_backward(grad_q, table, kern, classes, nb, values, best, grad_reward, gra
         blocks = batch // 8
         taps = np.zeros((cells + 1) * blocks * 72, dtype)  # (P+1, B/8, 9, 8) lane-blocked; cell P: zero
         _vi5_step_taps(grad_q, kern, taps)
-        mirt = np.full((cells, 9), cells, np.int64)  # mirt[q, n]: the cell p with nb(n, p) = q, or P
-        for p in range(cells):
-            for n in range(9):
-                if nbt[p, n] < cells:
-                    mirt[nbt[p, n], n] = p
-        _fold_taps(taps.reshape(cells + 1, blocks, 9, 8), mirt, dv)
+        _fold_taps(taps.reshape(cells + 1, blocks, 9, 8), nbm, dv)
     for p in range(cells):
         for a in range(0 if taps_first else num_actions):  # else: each (action, tap) added into the reached row
             g_row = grad_q[a, p]

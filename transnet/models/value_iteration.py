@@ -150,8 +150,10 @@ def _fused_backward(ctx, grad_q):
     grad_np = _pad_lanes(grad_q.detach().numpy(), lanes)
     grad_reward = np.empty_like(grad_np)
     grad_table = torch.zeros(table_np.shape, dtype=grad_q.dtype)
-    cpu_kernels().vi_backward(grad_np, table_np, kern, classes_np, neighbour_index(height, width, grad_q.device).numpy(),
-                              values, best, grad_reward, grad_table.numpy())
+    device = grad_q.device
+    cpu_kernels().vi_backward(grad_np, table_np, kern, classes_np, neighbour_index(height, width, device).numpy(),
+                              neighbour_index(height, width, device, mirrored=True).numpy(), values, best, grad_reward,
+                              grad_table.numpy())
     return torch.from_numpy(grad_reward if lanes == batch else np.ascontiguousarray(grad_reward[..., :batch])), grad_table
 
 
