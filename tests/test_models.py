@@ -337,6 +337,31 @@ def test_gradients_reach_every_parameter(cfg):
     assert logits.shape == (6, 4, 5)
 
 
+@pytest.mark.parametrize("backend", ["fused", "tensor"])
+@pytest.mark.parametrize("kind", ["qmdpnet", "transnet"])
+def test_forward_loss_equals_forward_then_weighted_cross_entropy(monkeypatch, kind, backend):
+    # the trainer's loss: on CPU the policy head and the weighted CE are one fused node (network._PolicyLoss)
+    monkeypatch.setenv("TRANSNET_KERNELS", backend)
+    net = net64(kind, seed=3)
+    maps, goal, b0, actions, obs = random_inputs(5, 6, 7, 4, seed=8)
+    g = torch.Generator().manual_seed(9)
+    labels = torch.randint(0, 5, (5, 4), generator=g)
+    weights = (torch.rand(5, 4, generator=g) < 0.7).double()
+    loss, last = net.forward_loss(maps, goal, b0, torch.ones(5), actions, obs, b0, labels, weights)
+    logits, last_ref = net(maps, goal, b0, torch.ones(5), actions, obs, b0)
+    ref = (F.cross_entropy(logits.reshape(-1, 5), labels.view(-1), reduction="none") * weights.view(-1)).sum()
+    assert loss.shape == () and loss.dtype == torch.float64
+    torch.testing.assert_close(loss, ref, rtol=1e-12, atol=1e-12)
+    assert torch.equal(last, last_ref) and not last.requires_grad
+    params = list(net.parameters())
+    for a, b, (name, _) in zip(torch.autograd.grad(3 * loss, params), torch.autograd.grad(3 * ref, params),
+                               net.named_parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12, msg=lambda m: f"{name}: {m}")
+    with torch.no_grad():  # validation passes run it without a graph
+        assert float(net.forward_loss(maps, goal, b0, torch.ones(5), actions, obs, b0, labels, weights)[0]) == \
+            pytest.approx(float(ref), rel=1e-12)
+
+
 def test_forward_carries_the_belief_across_blocks():
     net = net64("transnet", seed=1)
     maps, goal, b0, actions, obs = random_inputs(2, 6, 6, 8, seed=4)

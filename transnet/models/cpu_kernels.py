@@ -959,6 +959,94 @@ def scatter_add_columns(grad, index, out):  # pragma: no cover - compiled
             out[r, u] += acc[u, r]
 
 
+# -- f_R's backward (``network._PatchModels``) ---------------------------------------------------------------------
+
+
+@kernel
+def reward_model_backward5(grad_reward, index, patches, w1, hidden, grad_w0t, grad_b0, grad_w1, grad_b1):  # pragma: no cover
+    """Backward of f_R, r = W1 relu(W0 x + b0) + b1 on the distinct patches, and of its gather to the cells, for
+    A = 5: grad_reward (5, X) (cell x reads patch index[x]), patches (U, F), w1 (5, H), hidden (U, H) = relu(W0 x +
+    b0) -> grad_w0t (F, H) (W0's gradient transposed), grad_b0 (H,), grad_w1 (5, H), grad_b1 (5,) (all written).
+
+    The cells' gradients are summed onto the patches as ``scatter_add_columns`` sums them (same adds, same order),
+    then one pass over the patches builds each hidden row's gradient (W1^T g, masked by the ReLU) and files it into
+    the three weight gradients while it is in L1: no (U, H) gradient is written (as tensor ops: four GEMMs, the
+    ReLU's backward and two sums over (U, H) arrays larger than L2; ~0.7 -> 0.45 ms at U = 1,064 on AMD EPYC Zen 1).
+    The first layer's gradient skips the patches' zero entries (exact). Arrays indexed in full, the patch's five
+    output gradients hoisted: row views cost hundreds of cycles each in set-up and reference counting."""
+    units, feats = patches.shape
+    hid = hidden.shape[1]
+    dtype = hidden.dtype
+    g_r = np.zeros((units, 5), dtype)
+    for x in range(index.shape[0]):
+        u = index[x]
+        for a in range(5):
+            g_r[u, a] += grad_reward[a, x]
+    grad_w0t[:] = 0
+    grad_b0[:] = 0
+    grad_w1[:] = 0
+    grad_b1[:] = 0
+    gh = np.empty(hid, dtype)
+    zero = np.zeros(1, dtype)[0]
+    for u in range(units):
+        g0, g1, g2, g3, g4 = g_r[u, 0], g_r[u, 1], g_r[u, 2], g_r[u, 3], g_r[u, 4]
+        grad_b1[0] += g0
+        grad_b1[1] += g1
+        grad_b1[2] += g2
+        grad_b1[3] += g3
+        grad_b1[4] += g4
+        for j in range(hid):
+            h = hidden[u, j]
+            v = g0 * w1[0, j] + g1 * w1[1, j] + g2 * w1[2, j] + g3 * w1[3, j] + g4 * w1[4, j]
+            v = v if h > 0 else zero  # the ReLU's backward: the gradient where its output is positive
+            gh[j] = v
+            grad_b0[j] += v
+            grad_w1[0, j] += g0 * h
+            grad_w1[1, j] += g1 * h
+            grad_w1[2, j] += g2 * h
+            grad_w1[3, j] += g3 * h
+            grad_w1[4, j] += g4 * h
+        for f in range(feats):
+            xv = patches[u, f]
+            if xv != 0:
+                for j in range(hid):
+                    grad_w0t[f, j] += xv * gh[j]
+
+
+@kernel
+def observation_model_backward(grad_z, index, patches, sig, z_t, total, grad_wz, grad_bz):  # pragma: no cover
+    """Backward of f_Z, z = s / (sum_o s + 1e-8) with s = sigmoid(Wz x + bz) on the distinct patches, and of its
+    gather to the cells: grad_z (O, X), index (X,), patches (U, F) (f_Z reads the first Fz columns), sig, z_t (O, U)
+    and total (1, U) as the forward kept them -> grad_wz (O, Fz), grad_bz (O,) (written). The cells' gradients are
+    summed onto the patches as ``scatter_add_columns`` sums them; then per patch, the tensor path's element-wise
+    chain (dL/dz -> dL/ds -> dL/dpre) in its order, with the weight gradient skipping zero entries (exact): one
+    pass instead of ~8 tensor ops on (O, U) arrays."""
+    num_obs, zfeats = grad_wz.shape
+    units = patches.shape[0]
+    dtype = sig.dtype
+    g_z = np.zeros((units, num_obs), dtype)
+    for x in range(index.shape[0]):
+        u = index[x]
+        for o in range(num_obs):
+            g_z[u, o] += grad_z[o, x]
+    grad_wz[:] = 0
+    grad_bz[:] = 0
+    zero = np.zeros(1, dtype)[0]
+    for u in range(units):
+        dot = zero
+        for o in range(num_obs):
+            dot += g_z[u, o] * z_t[o, u]
+        tot = total[0, u]
+        for o in range(num_obs):
+            s = sig[o, u]
+            gp = (g_z[u, o] - dot) / tot * s * (1 - s)
+            grad_bz[o] += gp
+            for f in range(zfeats):
+                xv = patches[u, f]
+                if xv != 0:
+                    grad_wz[o, f] += gp * xv
+
+
 # -- observation weighting and policy contraction (the rest of a training step's forward, cell-major) ------
 
 
@@ -1053,6 +1141,58 @@ def policy_backward(grad_out, q, beliefs, grad_beliefs, grad_q):  # pragma: no c
                 g_row, b_row = grad_out[t, a], beliefs[t + 1, p]
                 for b in range(batch):
                     gq_row[b] += b_row[b] * g_row[b]
+
+
+# -- the policy head and the training loss (``network._PolicyLoss``) -----------------------------------------------
+
+
+@kernel
+def policy_loss_forward(q, weight, bias, labels, weights, probs):  # pragma: no cover - compiled
+    """sum_i weights[i] * CE(f_pi(q_i), labels[i]) with f_pi(q) = weight q + bias: q (N, A), weight (A, A), bias
+    (A,), labels (N,) int64 in [0, A), weights (N,) -> the sum (float64); probs (N, A) = softmax(f_pi(q)) written
+    for the backward. CE as ``torch.nn.functional.cross_entropy``: max + log(sum exp(x - max)) - x[label]."""
+    rows, num_actions = q.shape
+    logits = np.empty(num_actions, np.float64)
+    total = 0.0
+    for i in range(rows):
+        top = -np.inf
+        for a in range(num_actions):
+            s = bias[a]
+            for k in range(num_actions):
+                s += weight[a, k] * q[i, k]
+            logits[a] = s
+            if s > top or s != s:
+                top = s
+        se = 0.0
+        for a in range(num_actions):
+            se += np.exp(logits[a] - top)
+        lse = top + np.log(se)
+        for a in range(num_actions):
+            probs[i, a] = np.exp(logits[a] - lse)
+        total += weights[i] * (lse - logits[labels[i]])
+    return total
+
+
+@kernel
+def policy_loss_backward(grad, q, weight, labels, weights, probs, grad_q, grad_weight, grad_bias):  # pragma: no cover
+    """Backward of ``policy_loss_forward`` for an incoming gradient ``grad`` of the sum: grad_q (N, A), grad_weight
+    (A, A), grad_bias (A,) (all written). dL/dlogit_i = grad * weights[i] * (softmax_i - onehot(labels[i]))."""
+    rows, num_actions = q.shape
+    grad_weight[:] = 0
+    grad_bias[:] = 0
+    d = np.empty(num_actions, np.float64)
+    for i in range(rows):
+        scale = grad * weights[i]
+        for a in range(num_actions):
+            d[a] = scale * (probs[i, a] - (1.0 if a == labels[i] else 0.0))
+            grad_bias[a] += d[a]
+            for k in range(num_actions):
+                grad_weight[a, k] += d[a] * q[i, k]
+        for k in range(num_actions):
+            acc = 0.0
+            for a in range(num_actions):
+                acc += d[a] * weight[a, k]
+            grad_q[i, k] = acc
 
 
 # -- optimiser ----------------------------------------------------------------------------------------------------

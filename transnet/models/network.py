@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -145,6 +146,33 @@ class ObservationWeights(nn.Module):
         return torch.softmax(self.fc1(torch.tanh(self.fc0(bits))), dim=-1)
 
 
+class _PolicyLoss(torch.autograd.Function):
+    """A training block's policy head and loss, sum_i w_i CE(f_pi(q_i), label_i), as one autograd node with fused CPU
+    loops (``cpu_kernels.policy_loss_*``): the same maths as ``f_pi`` + ``F.cross_entropy(reduction="none")`` times
+    the weights and summed, to rounding (the sum in float64). As tensor ops that is six ops forward and as many
+    autograd nodes back on (B*T, A) = (400, 5) tensors: ~0.7 ms per training step on this project's 2-core VM.
+    q (N, A), labels (N,) long, weights (N,) -> () in q's dtype."""
+
+    @staticmethod
+    def forward(ctx, q, weight, bias, labels, weights):
+        q_np = q.detach().contiguous().numpy()
+        w_np = weight.detach().numpy()
+        probs = np.empty_like(q_np)
+        labels_np = labels.contiguous().numpy()
+        weights_np = weights.detach().to(q.dtype).contiguous().numpy()
+        total = cpu_kernels().policy_loss_forward(q_np, w_np, bias.detach().numpy(), labels_np, weights_np, probs)
+        ctx.state = (q_np, w_np, labels_np, weights_np, probs)
+        return torch.tensor(total, dtype=q.dtype)
+
+    @staticmethod
+    def backward(ctx, grad):
+        q, weight, labels, weights, probs = ctx.state
+        grad_q, grad_weight, grad_bias = np.empty_like(q), np.empty_like(weight), np.empty(weight.shape[0], q.dtype)
+        cpu_kernels().policy_loss_backward(float(grad), q, weight, labels, weights, probs, grad_q, grad_weight,
+                                           grad_bias)
+        return torch.from_numpy(grad_q), torch.from_numpy(grad_weight), torch.from_numpy(grad_bias), None, None
+
+
 class _PatchModels(torch.autograd.Function):
     """f_R and f_Z on the distinct patches, gathered to every cell in value iteration's cell-major layout, with a
     hand-written backward (CPU, ``network.forward``). The same maths as ``RewardModel``/``ObservationModel`` +
@@ -154,7 +182,14 @@ class _PatchModels(torch.autograd.Function):
     flops (one thread, U = 1,016 patches, AMD EPYC Zen 2): f_R's output layer as (A, hidden) @ (hidden, U), 67 µs,
     where (U, hidden) @ (hidden, A) took 166-300 µs; f_Z and the weight gradients against the transposed patches
     (a contiguous (ch*9, U) copy) rather than a strided column slice of them (31 µs instead of 82 for f_Z's). The
-    outputs come out channel-first, as the gathers want them, with no transposing copy."""
+    outputs come out channel-first, as the gathers want them, with no transposing copy.
+
+    The backward is two fused passes over the patches (``cpu_kernels.reward_model_backward5`` for A = 5, and
+    ``observation_model_backward``): each sums the cells' gradients onto the patches and files a patch's gradient
+    into the weight gradients while it is in L1, with no (U, hidden) gradient array, instead of four GEMMs, the
+    ReLU's backward and ~10 element-wise ops (session 11: the Function's forward + backward 4.5-4.6 -> 3.5-3.8 ms at
+    batch 100, 10x10, U = 1,064, AMD EPYC Zen 1; docs/models.md). The forward stays GEMMs (a fused forward lost to
+    MKL: its output layer is a reduction that numba does not vectorise)."""
 
     @staticmethod
     def forward(ctx, patches, inverse_cm, cells, r_w0, r_b0, r_w1, r_b1, z_w0, z_b0, z_w1, z_b1):
@@ -175,33 +210,42 @@ class _PatchModels(torch.autograd.Function):
         z = r_t.new_empty(z_t.shape[0], index.shape[0])
         kernels.gather_columns(r_t.numpy(), index, reward.numpy())
         kernels.gather_columns(z_t.numpy(), index, z.numpy())
-        ctx.save_for_backward(patches_t, inverse_cm, hidden, sig, total, z_t, r_w0, r_w1, z_w0, z_b0, z_w1)
+        ctx.save_for_backward(patches, patches_t, inverse_cm, hidden, sig, total, z_t, r_w0, r_w1, z_w0, z_b0, z_w1)
         batch = index.shape[0] // cells
         return reward.view(-1, cells, batch), z.view(-1, cells, batch)
 
     @staticmethod
     def backward(ctx, grad_reward, grad_z):
-        patches_t, inverse_cm, hidden, sig, total, z_t, r_w0, r_w1, z_w0, z_b0, z_w1 = ctx.saved_tensors
+        patches, patches_t, inverse_cm, hidden, sig, total, z_t, r_w0, r_w1, z_w0, z_b0, z_w1 = ctx.saved_tensors
         kernels = cpu_kernels()
         index = inverse_cm.numpy()
         units = patches_t.shape[1]
-        g_r = grad_reward.new_zeros(grad_reward.shape[0], units)  # (A, U): sum over the cells of each patch
-        g_z = grad_z.new_zeros(grad_z.shape[0], units)  # (O, U)
-        kernels.scatter_add_columns(grad_reward.reshape(grad_reward.shape[0], -1).contiguous().numpy(), index,
-                                    g_r.numpy())
-        kernels.scatter_add_columns(grad_z.reshape(grad_z.shape[0], -1).contiguous().numpy(), index, g_z.numpy())
+        num_actions = grad_reward.shape[0]
         # f_R: r = W1 relu(W0 x + b0) + b1
-        w1 = r_w1.view(r_w1.shape[0], -1)
-        grad_r_b1 = g_r.sum(dim=1)
-        grad_r_w1 = g_r @ hidden  # (A, hidden)
-        g_h = torch.ops.aten.threshold_backward(g_r.t() @ w1, hidden, 0.0)  # (U, hidden): relu backward, one op
-        grad_r_b0 = g_h.sum(dim=0)
-        grad_r_w0 = (patches_t @ g_h).t()  # (hidden, (ch+1)*9)
+        w1 = r_w1.view(num_actions, -1)
+        if num_actions == 5:  # both networks: one fused pass (cpu_kernels.reward_model_backward5)
+            hid = w1.shape[1]
+            grad_w0t = torch.empty(patches.shape[1], hid, dtype=hidden.dtype)
+            grad_r_b0, grad_r_w1 = hidden.new_empty(hid), hidden.new_empty(num_actions, hid)
+            grad_r_b1 = hidden.new_empty(num_actions)
+            kernels.reward_model_backward5(grad_reward.reshape(num_actions, -1).contiguous().numpy(), index,
+                                           patches.numpy(), w1.contiguous().numpy(), hidden.numpy(), grad_w0t.numpy(),
+                                           grad_r_b0.numpy(), grad_r_w1.numpy(), grad_r_b1.numpy())
+            grad_r_w0 = grad_w0t.t()  # (hidden, (ch+1)*9)
+        else:
+            g_r = grad_reward.new_zeros(num_actions, units)  # (A, U)
+            kernels.scatter_add_columns(grad_reward.reshape(num_actions, -1).contiguous().numpy(), index, g_r.numpy())
+            grad_r_b1 = g_r.sum(dim=1)
+            grad_r_w1 = g_r @ hidden  # (A, hidden)
+            g_h = torch.ops.aten.threshold_backward(g_r.t() @ w1, hidden, 0.0)  # (U, hidden): relu backward, one op
+            grad_r_b0 = g_h.sum(dim=0)
+            grad_r_w0 = (patches_t @ g_h).t()  # (hidden, (ch+1)*9)
         # f_Z: z = s / (sum_o s + 1e-8), s = sigmoid(Wz x + bz), Wz = W1 W0, bz = W1 b0 + b1
-        g_s = (g_z - (g_z * z_t).sum(dim=0, keepdim=True)) / total  # (O, U)
-        g_pre = g_s * sig * (1 - sig)
-        grad_bz = g_pre.sum(dim=1)  # (O,)
-        grad_wz = g_pre @ patches_t[:z_w0[0].numel()].t()  # (O, ch*9)
+        num_obs = grad_z.shape[0]
+        grad_wz = sig.new_empty(num_obs, z_w0[0].numel())  # (O, ch*9)
+        grad_bz = sig.new_empty(num_obs)
+        kernels.observation_model_backward(grad_z.reshape(num_obs, -1).contiguous().numpy(), index, patches.numpy(),
+                                           sig.numpy(), z_t.numpy(), total.numpy(), grad_wz.numpy(), grad_bz.numpy())
         zw0, zw1 = z_w0.view(z_w0.shape[0], -1), z_w1.view(z_w1.shape[0], -1)
         grad_z_w1 = torch.addr(grad_wz @ zw0.t(), grad_bz, z_b0)  # (O, hidden)
         grad_z_w0 = zw1.t() @ grad_wz  # (hidden, ch*9)
@@ -309,6 +353,25 @@ class PlannerFilterNet(nn.Module):
         ``belief``, detached); actions (B, T) long a_t; obs (B, T, 4) bits of o_t.
         -> logits (B, T, A) (step t predicts a_{t+1}), belief after the last step (B, H, W), detached.
         """
+        q, last = self._block(image, goal, b0, isstart, actions, obs, belief, k)
+        return self.f_pi(q), last
+
+    def forward_loss(self, image: torch.Tensor, goal: torch.Tensor, b0: torch.Tensor, isstart: torch.Tensor,
+                     actions: torch.Tensor, obs: torch.Tensor, belief: torch.Tensor, labels: torch.Tensor,
+                     weights: torch.Tensor, k: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The training loss of one BPTT block: ``forward`` then sum_{b,t} weights[b, t] * CE(logits[b, t],
+        labels[b, t]) (labels (B, T) long a_{t+1}, weights (B, T): 0 for padding). -> (that sum (), belief after
+        the last step (B, H, W), detached). On CPU the policy head and the loss are one fused node (``_PolicyLoss``)."""
+        q, last = self._block(image, goal, b0, isstart, actions, obs, belief, k)
+        num_actions = q.shape[-1]
+        q_rows, labels, weights = q.reshape(-1, num_actions), labels.reshape(-1), weights.reshape(-1)
+        if use_fused(q_rows, self.f_pi.weight):
+            return _PolicyLoss.apply(q_rows, self.f_pi.weight, self.f_pi.bias, labels, weights), last
+        ce = nn.functional.cross_entropy(self.f_pi(q_rows), labels, reduction="none")
+        return (ce * weights).sum(), last
+
+    def _block(self, image, goal, b0, isstart, actions, obs, belief, k):
+        """``forward`` before the policy head: (q (B, T, A) = sum_s Q_K(s, .) b_t(s), belief after the last step)."""
         batch, steps = actions.shape
         height, width = image.shape[-2:]
         dtype = self.f_pi.weight.dtype
@@ -319,14 +382,13 @@ class PlannerFilterNet(nn.Module):
         w_obs = self.f_o(obs.reshape(batch * steps, -1).to(dtype)).view(batch, steps, -1)  # (B, T, O)
         if use_fused(self.f_pi.weight, b, w_obs):  # CPU: filter, Z_o and the policy's sum in one fused Function
             q_cm, z_cm, classes, filter_table = self._plan(image, goal, k, z_cell_major=True)
-            q, last = filter_and_act(filter_table, classes, b, actions, z_cm, w_obs, q_cm, exact=self.cfg.exact_belief)
-            return self.f_pi(q), last
+            return filter_and_act(filter_table, classes, b, actions, z_cm, w_obs, q_cm, exact=self.cfg.exact_belief)
         ctx = self.plan(image, goal, k)
         z_obs = torch.bmm(w_obs, ctx.z.view(batch, w_obs.shape[2], -1)).view(batch, steps, height, width)  # Z_o
         beliefs = filter_beliefs(ctx.filter_kernels, ctx.classes, b, actions, z_obs, exact=self.cfg.exact_belief)
         q_cells = ctx.q.reshape(batch, self.cfg.num_actions, -1).transpose(1, 2)  # (B, P, A)
         q = torch.bmm(beliefs.view(batch, steps, -1), q_cells)  # (B, T, A)
-        return self.f_pi(q), beliefs[:, -1].detach()
+        return q, beliefs[:, -1].detach()
 
 
 def build_model(cfg: ModelConfig, seed: int | None = None) -> PlannerFilterNet:

@@ -191,8 +191,10 @@ class Trainer:
         image = self.images[batches["image"][i]]
         # the goal map: F.one_hot's value checks (a min/max and two host syncs) cost more than this scatter
         goal = image.new_zeros(B, H * W).scatter_(1, self.goals[traj].view(B, 1), 1.0).view(B, H, W)
-        logits, belief = model(image, goal, self.b0[traj], batches["isstart"][i], batches["actions"][i],
-                               batches["obs"][i], belief)
+        args = (image, goal, self.b0[traj], batches["isstart"][i], batches["actions"][i], batches["obs"][i], belief)
+        if hasattr(model, "forward_loss"):  # PlannerFilterNet: the policy head and the loss fused on CPU
+            return model.forward_loss(*args, batches["labels"][i], batches["weights"][i])
+        logits, belief = model(*args)
         ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), batches["labels"][i].reshape(-1),
                              reduction="none")
         return (ce * batches["weights"][i].reshape(-1)).sum(), belief
