@@ -949,14 +949,23 @@ def scatter_add_columns(grad, index, out):  # pragma: no cover - compiled
     same adds in the same order per entry, so the same bits (out zero on entry, as every caller passes it); at
     training size (X = 10,000 cells, U = 1,064 patches) 675 -> 260 µs for R = 17, 112 -> 75 µs for R = 5."""
     rows, cols = grad.shape[0], out.shape[1]
-    acc = np.zeros((cols, rows), grad.dtype)
+    acc = _patch_sums(grad, index, cols)
+    for r in range(rows):
+        for u in range(cols):
+            out[r, u] += acc[u, r]
+
+
+@kernel
+def _patch_sums(grad, index, units):  # pragma: no cover - compiled
+    """acc (U, R) with acc[u, r] = sum of grad[r, x] over the cells x with index[x] = u, x ascending: the sums of
+    ``scatter_add_columns`` (and the f_R/f_Z backward passes), with the rows innermost (see there)."""
+    rows = grad.shape[0]
+    acc = np.zeros((units, rows), grad.dtype)
     for x in range(index.shape[0]):
         u = index[x]
         for r in range(rows):
             acc[u, r] += grad[r, x]
-    for r in range(rows):
-        for u in range(cols):
-            out[r, u] += acc[u, r]
+    return acc
 
 
 # -- f_R's backward (``network._PatchModels``) ---------------------------------------------------------------------
@@ -977,11 +986,7 @@ def reward_model_backward5(grad_reward, index, patches, w1, hidden, grad_w0t, gr
     units, feats = patches.shape
     hid = hidden.shape[1]
     dtype = hidden.dtype
-    g_r = np.zeros((units, 5), dtype)
-    for x in range(index.shape[0]):
-        u = index[x]
-        for a in range(5):
-            g_r[u, a] += grad_reward[a, x]
+    g_r = _patch_sums(grad_reward, index, units)  # (U, 5)
     grad_w0t[:] = 0
     grad_b0[:] = 0
     grad_w1[:] = 0
@@ -1024,11 +1029,7 @@ def observation_model_backward(grad_z, index, patches, sig, z_t, total, grad_wz,
     num_obs, zfeats = grad_wz.shape
     units = patches.shape[0]
     dtype = sig.dtype
-    g_z = np.zeros((units, num_obs), dtype)
-    for x in range(index.shape[0]):
-        u = index[x]
-        for o in range(num_obs):
-            g_z[u, o] += grad_z[o, x]
+    g_z = _patch_sums(grad_z, index, units)  # (U, O)
     grad_wz[:] = 0
     grad_bz[:] = 0
     zero = np.zeros(1, dtype)[0]

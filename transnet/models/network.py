@@ -367,8 +367,7 @@ class PlannerFilterNet(nn.Module):
         q_rows, labels, weights = q.reshape(-1, num_actions), labels.reshape(-1), weights.reshape(-1)
         if use_fused(q_rows, self.f_pi.weight):
             return _PolicyLoss.apply(q_rows, self.f_pi.weight, self.f_pi.bias, labels, weights), last
-        ce = nn.functional.cross_entropy(self.f_pi(q_rows), labels, reduction="none")
-        return (ce * weights).sum(), last
+        return weighted_cross_entropy(self.f_pi(q_rows), labels, weights), last
 
     def _block(self, image, goal, b0, isstart, actions, obs, belief, k):
         """``forward`` before the policy head: (q (B, T, A) = sum_s Q_K(s, .) b_t(s), belief after the last step)."""
@@ -389,6 +388,13 @@ class PlannerFilterNet(nn.Module):
         q_cells = ctx.q.reshape(batch, self.cfg.num_actions, -1).transpose(1, 2)  # (B, P, A)
         q = torch.bmm(beliefs.view(batch, steps, -1), q_cells)  # (B, T, A)
         return q, beliefs[:, -1].detach()
+
+
+def weighted_cross_entropy(logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """The training loss of a block as tensor ops: sum_i weights[i] * CE(logits[i], labels[i]). logits (..., A), labels
+    and weights (...) -> ()."""
+    ce = nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1), reduction="none")
+    return (ce * weights.reshape(-1)).sum()
 
 
 def build_model(cfg: ModelConfig, seed: int | None = None) -> PlannerFilterNet:

@@ -28,7 +28,6 @@ from typing import Callable
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tqdm import tqdm
 
 from transnet.errors import TransnetError
@@ -194,10 +193,10 @@ class Trainer:
         args = (image, goal, self.b0[traj], batches["isstart"][i], batches["actions"][i], batches["obs"][i], belief)
         if hasattr(model, "forward_loss"):  # PlannerFilterNet: the policy head and the loss fused on CPU
             return model.forward_loss(*args, batches["labels"][i], batches["weights"][i])
+        from transnet.models.network import weighted_cross_entropy  # lazy, as build_model above
+
         logits, belief = model(*args)
-        ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), batches["labels"][i].reshape(-1),
-                             reduction="none")
-        return (ce * batches["weights"][i].reshape(-1)).sum(), belief
+        return weighted_cross_entropy(logits, batches["labels"][i], batches["weights"][i]), belief
 
     def _validate(self, model, feed: dict, n: int, entries: int) -> float:
         """Mean weighted CE over the validation pass. Like the training loss, padding inside a
