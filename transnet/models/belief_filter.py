@@ -16,6 +16,7 @@ table (C, A, 9) -> beliefs (B, T, H, W).
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from transnet.models.backend import cpu_kernels, use_fused
@@ -23,21 +24,25 @@ from transnet.models.transition import neighbour_index, predict
 
 
 def _cell_major_inputs(table, classes, b0, actions, height, width, dtype):
-    """What both fused filters hand the kernels: (flat (9, C*A) table, A, classes (P+1, B) with a zero row P for
-    out-of-grid taps, nb (9, P), actions (T, B), beliefs (T+1, P+1, B) tensor with b_0 in row 0, pred (T, P, B),
-    sums (T, B)); numpy views except ``beliefs``."""
+    """What both fused filters hand the kernels, from numpy arrays table (C, A, 9), classes (B, P) int64, b0 (B, P),
+    actions (B, T) int64: (flat (9, C*A) table, A, classes (P+1, B) with a zero row P for out-of-grid taps,
+    nb (9, P), actions (T, B), beliefs (T+1, P+1, B) with b_0 in row 0 (the rest zero), pred (T, P, B), sums (T, B))."""
     batch, cells = classes.shape
     steps = actions.shape[1]
-    nb = neighbour_index(height, width, torch.device("cpu")).numpy()
+    nb = neighbour_index(height, width, _CPU).numpy()
     num_classes, num_actions, _ = table.shape
-    flat = table.detach().permute(2, 0, 1).reshape(9, num_classes * num_actions).contiguous().numpy()
-    classes_cm = torch.cat([classes.t(), classes.new_zeros(1, batch)]).contiguous().numpy()
-    beliefs = torch.zeros(steps + 1, cells + 1, batch, dtype=dtype)
-    beliefs[0, :cells] = b0.t()
-    actions_cm = actions.t().contiguous().numpy()
-    pred = torch.empty(steps, cells, batch, dtype=dtype).numpy()
-    sums = torch.empty(steps, batch, dtype=dtype).numpy()
+    flat = np.ascontiguousarray(table.transpose(2, 0, 1).reshape(9, num_classes * num_actions))
+    classes_cm = np.zeros((cells + 1, batch), np.int64)
+    classes_cm[:cells] = classes.T
+    beliefs = np.zeros((steps + 1, cells + 1, batch), dtype)
+    beliefs[0, :cells] = b0.T
+    actions_cm = np.ascontiguousarray(actions.T)
+    pred = np.empty((steps, cells, batch), dtype)
+    sums = np.empty((steps, batch), dtype)
     return flat, num_actions, classes_cm, nb, actions_cm, beliefs, pred, sums
+
+
+_CPU = torch.device("cpu")
 
 
 class _FusedFilter(torch.autograd.Function):
@@ -45,14 +50,13 @@ class _FusedFilter(torch.autograd.Function):
     def forward(ctx, table, classes, b0, actions, z_obs, height, width, exact):
         # table (C, A, 9); classes (B, P) long; b0 (B, P); actions (B, T) long; z_obs (B, T, P) -> (B, T, P)
         cells = classes.shape[1]
-        flat, num_actions, classes_cm, nb, actions_cm, beliefs, pred, sums = _cell_major_inputs(
-            table, classes, b0, actions, height, width, z_obs.dtype)
         z_cm = z_obs.detach().permute(1, 2, 0).contiguous().numpy()  # (T, P, B)
-        cpu_kernels().filter_forward(flat, num_actions, classes_cm, nb, actions_cm, z_cm, beliefs.numpy(), exact,
-                                     pred, sums)
+        flat, num_actions, classes_cm, nb, actions_cm, beliefs, pred, sums = _cell_major_inputs(
+            table.detach().numpy(), classes.numpy(), b0.detach().numpy(), actions.numpy(), height, width, z_cm.dtype)
+        cpu_kernels().filter_forward(flat, num_actions, classes_cm, nb, actions_cm, z_cm, beliefs, exact, pred, sums)
         if any(ctx.needs_input_grad):
-            ctx.state = (flat, num_actions, classes_cm, nb, actions_cm, z_cm, beliefs.numpy(), exact, pred, sums)
-        return beliefs[1:, :cells].permute(2, 0, 1).contiguous()
+            ctx.state = (flat, num_actions, classes_cm, nb, actions_cm, z_cm, beliefs, exact, pred, sums)
+        return torch.from_numpy(beliefs[1:, :cells]).permute(2, 0, 1).contiguous()
 
     @staticmethod
     def backward(ctx, grad_beliefs):
@@ -70,57 +74,77 @@ class _FusedFilter(torch.autograd.Function):
                 grad_z.permute(2, 0, 1).contiguous(), None, None, None)
 
 
+def filter_policy_forward(table, classes, b0, actions, z_cm, w_obs, q_cm, height, width, exact):
+    """A training block's observation weighting, filter and policy contraction with ``cpu_kernels`` on numpy arrays
+    (``_FusedFilterPolicy`` and ``direct_step``): table (C, A, 9); classes (B, P) int64; b0 (B, P); actions (B, T)
+    int64; z_cm (O, P, B) f_Z; w_obs (B, T, O) f_O(o_t); q_cm (A, P, B) Q_K, all C-contiguous -> (policy (T, A, B)
+    = sum_s Q_K(s, .) b_t(s), b_T (B, P), what ``filter_policy_backward`` needs)."""
+    kernels = cpu_kernels()
+    batch, cells = classes.shape
+    steps = actions.shape[1]
+    dtype = z_cm.dtype
+    flat, num_actions, classes_cm, nb, actions_cm, beliefs, pred, sums = _cell_major_inputs(
+        table, classes, b0, actions, height, width, dtype)
+    w_cm = np.ascontiguousarray(w_obs.transpose(1, 2, 0))  # (T, O, B)
+    z_obs = np.empty((steps, cells, batch), dtype)
+    kernels.weigh_observations(w_cm, z_cm, z_obs)
+    kernels.filter_forward(flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums)
+    policy = np.empty((steps, q_cm.shape[0], batch), dtype)
+    kernels.policy_forward(q_cm, beliefs, policy)
+    last = np.ascontiguousarray(beliefs[steps, :cells].T)
+    state = (flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums, w_cm, z_cm, q_cm)
+    return policy, last, state
+
+
+def filter_policy_backward(state, grad_policy):
+    """The backward of ``filter_policy_forward``: grad_policy (T, A, B) C-contiguous -> (grad_flat (9, C*A) of the
+    table in the kernels' layout, column c*A + a; grad_b0 (P+1, B), row P scratch; grad_z (O, P, B); grad_w (T, O, B);
+    grad_q (A, P, B)), numpy."""
+    flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums, w_cm, z_np, q_np = state
+    kernels = cpu_kernels()
+    steps, cells, batch = pred.shape
+    dtype = grad_policy.dtype
+    grad_beliefs = np.empty((steps, cells, batch), dtype)
+    grad_q = np.empty(q_np.shape, dtype)
+    kernels.policy_backward(grad_policy, q_np, beliefs, grad_beliefs, grad_q)
+    grad_flat = np.zeros(flat.shape, dtype)
+    grad_zobs = np.empty((steps, cells, batch), dtype)
+    grad_b0 = np.empty((cells + 1, batch), dtype)
+    kernels.filter_backward(grad_beliefs, flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact,
+                            pred, sums, grad_flat, grad_zobs, grad_b0)
+    grad_w = np.empty(w_cm.shape, dtype)
+    grad_z = np.empty(z_np.shape, dtype)
+    kernels.weigh_observations_backward(grad_zobs, w_cm, z_np, grad_w, grad_z)
+    return grad_flat, grad_b0, grad_z, grad_w, grad_q
+
+
 class _FusedFilterPolicy(torch.autograd.Function):
     """The filter of a BPTT block with the observation weighting before it and the policy's Q-belief contraction
     after it, all cell-major in one Function (``network.forward`` on CPU): the two batched matmuls and the layout
-    copies around them (~10 tensor ops and their autograd nodes) become four lane-vectorised passes."""
+    copies around them (~10 tensor ops and their autograd nodes) become four lane-vectorised passes
+    (``filter_policy_forward``/``filter_policy_backward``)."""
 
     @staticmethod
     def forward(ctx, table, classes, b0, actions, z_cm, w_obs, q_cm, height, width, exact):
         # table (C, A, 9); classes (B, P) long; b0 (B, P); actions (B, T) long; z_cm (O, P, B) f_Z; w_obs (B, T, O)
         # f_O(o_t); q_cm (A, P, B) Q_K -> (policy (B, T, A) = sum_s Q_K(s, .) b_t(s), b_T (B, P) not differentiable)
-        kernels = cpu_kernels()
-        batch, cells = classes.shape
-        steps = actions.shape[1]
-        dtype = z_cm.dtype
-        flat, num_actions, classes_cm, nb, actions_cm, beliefs, pred, sums = _cell_major_inputs(
-            table, classes, b0, actions, height, width, dtype)
-        w_cm = w_obs.detach().permute(1, 2, 0).contiguous().numpy()  # (T, O, B)
-        z_np, q_np = z_cm.detach().numpy(), q_cm.detach().numpy()
-        z_obs = torch.empty(steps, cells, batch, dtype=dtype).numpy()
-        kernels.weigh_observations(w_cm, z_np, z_obs)
-        beliefs_np = beliefs.numpy()
-        kernels.filter_forward(flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs_np, exact, pred, sums)
-        policy = torch.empty(steps, q_cm.shape[0], batch, dtype=dtype)
-        kernels.policy_forward(q_np, beliefs_np, policy.numpy())
-        last = beliefs[steps, :cells].t().contiguous()
+        policy, last, state = filter_policy_forward(
+            table.detach().numpy(), classes.numpy(), b0.detach().numpy(), actions.numpy(), z_cm.detach().numpy(),
+            w_obs.detach().numpy(), q_cm.detach().numpy(), height, width, exact)
+        last = torch.from_numpy(last)
         ctx.mark_non_differentiable(last)
         if any(ctx.needs_input_grad):
-            ctx.state = (flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs_np, exact, pred, sums, w_cm,
-                         z_np, q_np)
-        return policy.permute(2, 0, 1), last
+            ctx.state = state
+        return torch.from_numpy(policy).permute(2, 0, 1), last
 
     @staticmethod
     def backward(ctx, grad_policy, _grad_last):
-        flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums, w_cm, z_np, q_np = ctx.state
-        kernels = cpu_kernels()
-        steps, cells, batch = pred.shape
-        dtype = grad_policy.dtype
-        grad_beliefs = torch.empty(steps, cells, batch, dtype=dtype).numpy()
-        grad_q = torch.empty(q_np.shape, dtype=dtype)
-        kernels.policy_backward(grad_policy.permute(1, 2, 0).contiguous().numpy(), q_np, beliefs, grad_beliefs,
-                                grad_q.numpy())
-        grad_flat = torch.zeros(flat.shape, dtype=dtype)
-        grad_zobs = torch.empty(steps, cells, batch, dtype=dtype).numpy()
-        grad_b0 = torch.empty(cells + 1, batch, dtype=dtype)
-        kernels.filter_backward(grad_beliefs, flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact,
-                                pred, sums, grad_flat.numpy(), grad_zobs, grad_b0.numpy())
-        grad_w = torch.empty(w_cm.shape, dtype=dtype)
-        grad_z = torch.empty(z_np.shape, dtype=dtype)
-        kernels.weigh_observations_backward(grad_zobs, w_cm, z_np, grad_w.numpy(), grad_z.numpy())
-        grad_table = grad_flat.view(9, -1, num_actions).permute(1, 2, 0)  # (C, A, 9)
-        return (grad_table, None, grad_b0[:cells].t(), None, grad_z, grad_w.permute(2, 0, 1), grad_q,
-                None, None, None)
+        grad_flat, grad_b0, grad_z, grad_w, grad_q = filter_policy_backward(
+            ctx.state, grad_policy.permute(1, 2, 0).contiguous().numpy())
+        num_actions, cells = ctx.state[1], grad_z.shape[1]
+        grad_table = torch.from_numpy(grad_flat).view(9, -1, num_actions).permute(1, 2, 0)  # (C, A, 9)
+        return (grad_table, None, torch.from_numpy(grad_b0[:cells].T), None, torch.from_numpy(grad_z),
+                torch.from_numpy(grad_w).permute(2, 0, 1), torch.from_numpy(grad_q), None, None, None)
 
 
 def filter_and_act(table: torch.Tensor, classes: torch.Tensor, b0: torch.Tensor, actions: torch.Tensor,

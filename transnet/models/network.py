@@ -146,6 +146,24 @@ class ObservationWeights(nn.Module):
         return torch.softmax(self.fc1(torch.tanh(self.fc0(bits))), dim=-1)
 
 
+def policy_loss_forward(q: np.ndarray, weight: np.ndarray, bias: np.ndarray, labels: np.ndarray,
+                        weights: np.ndarray):
+    """``_PolicyLoss``'s forward on numpy arrays (also ``direct_step``): q (N, A), weight (A, A), bias (A,), labels (N,)
+    int64, weights (N,) in q's dtype, all C-contiguous -> (sum_i w_i CE(f_pi(q_i), label_i) as a float, what
+    ``policy_loss_backward`` needs)."""
+    probs = np.empty_like(q)
+    total = cpu_kernels().policy_loss_forward(q, weight, bias, labels, weights, probs)
+    return total, (q, weight, labels, weights, probs)
+
+
+def policy_loss_backward(state, grad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The backward of ``policy_loss_forward`` for an incoming gradient ``grad`` -> (grad_q, grad_weight, grad_bias)."""
+    q, weight, labels, weights, probs = state
+    grad_q, grad_weight, grad_bias = np.empty_like(q), np.empty_like(weight), np.empty(weight.shape[0], q.dtype)
+    cpu_kernels().policy_loss_backward(grad, q, weight, labels, weights, probs, grad_q, grad_weight, grad_bias)
+    return grad_q, grad_weight, grad_bias
+
+
 class _PolicyLoss(torch.autograd.Function):
     """A training block's policy head and loss, sum_i w_i CE(f_pi(q_i), label_i), as one autograd node with fused CPU
     loops (``cpu_kernels.policy_loss_*``): the same maths as ``f_pi`` + ``F.cross_entropy(reduction="none")`` times
@@ -155,22 +173,80 @@ class _PolicyLoss(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, q, weight, bias, labels, weights):
-        q_np = q.detach().contiguous().numpy()
-        w_np = weight.detach().numpy()
-        probs = np.empty_like(q_np)
-        labels_np = labels.contiguous().numpy()
-        weights_np = weights.detach().to(q.dtype).contiguous().numpy()
-        total = cpu_kernels().policy_loss_forward(q_np, w_np, bias.detach().numpy(), labels_np, weights_np, probs)
-        ctx.state = (q_np, w_np, labels_np, weights_np, probs)
+        total, ctx.state = policy_loss_forward(q.detach().contiguous().numpy(), weight.detach().numpy(),
+                                               bias.detach().numpy(), labels.contiguous().numpy(),
+                                               weights.detach().to(q.dtype).contiguous().numpy())
         return torch.tensor(total, dtype=q.dtype)
 
     @staticmethod
     def backward(ctx, grad):
-        q, weight, labels, weights, probs = ctx.state
-        grad_q, grad_weight, grad_bias = np.empty_like(q), np.empty_like(weight), np.empty(weight.shape[0], q.dtype)
-        cpu_kernels().policy_loss_backward(float(grad), q, weight, labels, weights, probs, grad_q, grad_weight,
-                                           grad_bias)
+        grad_q, grad_weight, grad_bias = policy_loss_backward(ctx.state, float(grad))
         return torch.from_numpy(grad_q), torch.from_numpy(grad_weight), torch.from_numpy(grad_bias), None, None
+
+
+def patch_models_forward(patches, inverse_cm, cells, r_w0, r_b0, r_w1, r_b1, z_w0, z_b0, z_w1, z_b1):
+    """``_PatchModels``'s forward (also ``direct_step``), without autograd: patches (U, (ch+1)*9) tensor; inverse_cm
+    (P*B,) int64 numpy, cell-major; the conv weights as the modules hold them (detached or under no_grad) ->
+    (reward (A, P, B), z (O, P, B) numpy, what ``patch_models_backward`` needs)."""
+    kernels = cpu_kernels()
+    patches_t = patches.t().contiguous()  # ((ch+1)*9, U)
+    z_cols_t = patches_t[:z_w0[0].numel()]  # f_Z sees the image channels only: (ch*9, U)
+    w0, w1 = r_w0.view(r_w0.shape[0], -1), r_w1.view(r_w1.shape[0], -1)  # (hidden, (ch+1)*9), (A, hidden)
+    hidden = torch.addmm(r_b0, patches, w0.t()).relu_()  # (U, hidden)
+    r_t = torch.addmm(r_b1.unsqueeze(1), w1, hidden.t())  # (A, U)
+    zw, zb = ObservationModel.compose(z_w0, z_b0, z_w1, z_b1)  # (O, ch*9), (O,)
+    sig = torch.sigmoid(torch.addmm(zb.unsqueeze(1), zw, z_cols_t))  # (O, U)
+    total = sig.sum(dim=0, keepdim=True) + 1e-8  # (1, U)
+    z_t = sig / total
+    r_np, z_np = r_t.numpy(), z_t.numpy()
+    reward = np.empty((r_np.shape[0], inverse_cm.shape[0]), r_np.dtype)
+    z = np.empty((z_np.shape[0], inverse_cm.shape[0]), z_np.dtype)
+    kernels.gather_columns(r_np, inverse_cm, reward)
+    kernels.gather_columns(z_np, inverse_cm, z)
+    batch = inverse_cm.shape[0] // cells
+    state = (patches, patches_t, inverse_cm, hidden, sig, total, z_t, r_w0, r_w1, z_w0, z_b0, z_w1)
+    return reward.reshape(-1, cells, batch), z.reshape(-1, cells, batch), state
+
+
+def patch_models_backward(state, grad_reward: np.ndarray, grad_z: np.ndarray) -> tuple[torch.Tensor, ...]:
+    """The backward of ``patch_models_forward``: grad_reward (A, P, B), grad_z (O, P, B) numpy -> the gradients of
+    (r_w0, r_b0, r_w1, r_b1, z_w0, z_b0, z_w1, z_b1), tensors in the parameters' shapes."""
+    patches, patches_t, inverse_cm, hidden, sig, total, z_t, r_w0, r_w1, z_w0, z_b0, z_w1 = state
+    kernels = cpu_kernels()
+    index = inverse_cm
+    units = patches_t.shape[1]
+    num_actions = grad_reward.shape[0]
+    grad_reward = np.ascontiguousarray(grad_reward.reshape(num_actions, -1))
+    # f_R: r = W1 relu(W0 x + b0) + b1
+    w1 = r_w1.view(num_actions, -1)
+    if num_actions == 5:  # both networks: one fused pass (cpu_kernels.reward_model_backward5)
+        hid = w1.shape[1]
+        grad_w0t = torch.empty(patches.shape[1], hid, dtype=hidden.dtype)
+        grad_r_b0, grad_r_w1 = hidden.new_empty(hid), hidden.new_empty(num_actions, hid)
+        grad_r_b1 = hidden.new_empty(num_actions)
+        kernels.reward_model_backward5(grad_reward, index, patches.numpy(), w1.contiguous().numpy(), hidden.numpy(),
+                                       grad_w0t.numpy(), grad_r_b0.numpy(), grad_r_w1.numpy(), grad_r_b1.numpy())
+        grad_r_w0 = grad_w0t.t()  # (hidden, (ch+1)*9)
+    else:
+        g_r = hidden.new_zeros(num_actions, units)  # (A, U)
+        kernels.scatter_add_columns(grad_reward, index, g_r.numpy())
+        grad_r_b1 = g_r.sum(dim=1)
+        grad_r_w1 = g_r @ hidden  # (A, hidden)
+        g_h = torch.ops.aten.threshold_backward(g_r.t() @ w1, hidden, 0.0)  # (U, hidden): relu backward, one op
+        grad_r_b0 = g_h.sum(dim=0)
+        grad_r_w0 = (patches_t @ g_h).t()  # (hidden, (ch+1)*9)
+    # f_Z: z = s / (sum_o s + 1e-8), s = sigmoid(Wz x + bz), Wz = W1 W0, bz = W1 b0 + b1
+    num_obs = grad_z.shape[0]
+    grad_wz = sig.new_empty(num_obs, z_w0[0].numel())  # (O, ch*9)
+    grad_bz = sig.new_empty(num_obs)
+    kernels.observation_model_backward(np.ascontiguousarray(grad_z.reshape(num_obs, -1)), index, patches.numpy(),
+                                       sig.numpy(), z_t.numpy(), total.numpy(), grad_wz.numpy(), grad_bz.numpy())
+    zw0, zw1 = z_w0.view(z_w0.shape[0], -1), z_w1.view(z_w1.shape[0], -1)
+    grad_z_w1 = torch.addr(grad_wz @ zw0.t(), grad_bz, z_b0)  # (O, hidden)
+    grad_z_w0 = zw1.t() @ grad_wz  # (hidden, ch*9)
+    grad_z_b0 = zw1.t() @ grad_bz
+    return (grad_r_w0.reshape(r_w0.shape), grad_r_b0, grad_r_w1.view_as(r_w1), grad_r_b1, grad_z_w0.view_as(z_w0),
+            grad_z_b0, grad_z_w1.view_as(z_w1), grad_bz)
 
 
 class _PatchModels(torch.autograd.Function):
@@ -195,63 +271,14 @@ class _PatchModels(torch.autograd.Function):
     def forward(ctx, patches, inverse_cm, cells, r_w0, r_b0, r_w1, r_b1, z_w0, z_b0, z_w1, z_b1):
         # patches (U, (ch+1)*9); inverse_cm (P*B,) long, cell-major; conv weights as the modules hold them
         # -> reward (A, P, B), z (O, P, B)
-        kernels = cpu_kernels()
-        patches_t = patches.t().contiguous()  # ((ch+1)*9, U)
-        z_cols_t = patches_t[:z_w0[0].numel()]  # f_Z sees the image channels only: (ch*9, U)
-        w0, w1 = r_w0.view(r_w0.shape[0], -1), r_w1.view(r_w1.shape[0], -1)  # (hidden, (ch+1)*9), (A, hidden)
-        hidden = torch.addmm(r_b0, patches, w0.t()).relu_()  # (U, hidden)
-        r_t = torch.addmm(r_b1.unsqueeze(1), w1, hidden.t())  # (A, U)
-        zw, zb = ObservationModel.compose(z_w0, z_b0, z_w1, z_b1)  # (O, ch*9), (O,)
-        sig = torch.sigmoid(torch.addmm(zb.unsqueeze(1), zw, z_cols_t))  # (O, U)
-        total = sig.sum(dim=0, keepdim=True) + 1e-8  # (1, U)
-        z_t = sig / total
-        index = inverse_cm.numpy()
-        reward = r_t.new_empty(r_t.shape[0], index.shape[0])
-        z = r_t.new_empty(z_t.shape[0], index.shape[0])
-        kernels.gather_columns(r_t.numpy(), index, reward.numpy())
-        kernels.gather_columns(z_t.numpy(), index, z.numpy())
-        ctx.save_for_backward(patches, patches_t, inverse_cm, hidden, sig, total, z_t, r_w0, r_w1, z_w0, z_b0, z_w1)
-        batch = index.shape[0] // cells
-        return reward.view(-1, cells, batch), z.view(-1, cells, batch)
+        reward, z, ctx.state = patch_models_forward(patches, inverse_cm.numpy(), cells, r_w0, r_b0, r_w1, r_b1,
+                                                    z_w0, z_b0, z_w1, z_b1)
+        return torch.from_numpy(reward), torch.from_numpy(z)
 
     @staticmethod
     def backward(ctx, grad_reward, grad_z):
-        patches, patches_t, inverse_cm, hidden, sig, total, z_t, r_w0, r_w1, z_w0, z_b0, z_w1 = ctx.saved_tensors
-        kernels = cpu_kernels()
-        index = inverse_cm.numpy()
-        units = patches_t.shape[1]
-        num_actions = grad_reward.shape[0]
-        # f_R: r = W1 relu(W0 x + b0) + b1
-        w1 = r_w1.view(num_actions, -1)
-        if num_actions == 5:  # both networks: one fused pass (cpu_kernels.reward_model_backward5)
-            hid = w1.shape[1]
-            grad_w0t = torch.empty(patches.shape[1], hid, dtype=hidden.dtype)
-            grad_r_b0, grad_r_w1 = hidden.new_empty(hid), hidden.new_empty(num_actions, hid)
-            grad_r_b1 = hidden.new_empty(num_actions)
-            kernels.reward_model_backward5(grad_reward.reshape(num_actions, -1).contiguous().numpy(), index,
-                                           patches.numpy(), w1.contiguous().numpy(), hidden.numpy(), grad_w0t.numpy(),
-                                           grad_r_b0.numpy(), grad_r_w1.numpy(), grad_r_b1.numpy())
-            grad_r_w0 = grad_w0t.t()  # (hidden, (ch+1)*9)
-        else:
-            g_r = grad_reward.new_zeros(num_actions, units)  # (A, U)
-            kernels.scatter_add_columns(grad_reward.reshape(num_actions, -1).contiguous().numpy(), index, g_r.numpy())
-            grad_r_b1 = g_r.sum(dim=1)
-            grad_r_w1 = g_r @ hidden  # (A, hidden)
-            g_h = torch.ops.aten.threshold_backward(g_r.t() @ w1, hidden, 0.0)  # (U, hidden): relu backward, one op
-            grad_r_b0 = g_h.sum(dim=0)
-            grad_r_w0 = (patches_t @ g_h).t()  # (hidden, (ch+1)*9)
-        # f_Z: z = s / (sum_o s + 1e-8), s = sigmoid(Wz x + bz), Wz = W1 W0, bz = W1 b0 + b1
-        num_obs = grad_z.shape[0]
-        grad_wz = sig.new_empty(num_obs, z_w0[0].numel())  # (O, ch*9)
-        grad_bz = sig.new_empty(num_obs)
-        kernels.observation_model_backward(grad_z.reshape(num_obs, -1).contiguous().numpy(), index, patches.numpy(),
-                                           sig.numpy(), z_t.numpy(), total.numpy(), grad_wz.numpy(), grad_bz.numpy())
-        zw0, zw1 = z_w0.view(z_w0.shape[0], -1), z_w1.view(z_w1.shape[0], -1)
-        grad_z_w1 = torch.addr(grad_wz @ zw0.t(), grad_bz, z_b0)  # (O, hidden)
-        grad_z_w0 = zw1.t() @ grad_wz  # (hidden, ch*9)
-        grad_z_b0 = zw1.t() @ grad_bz
-        return (None, None, None, grad_r_w0.reshape(r_w0.shape), grad_r_b0, grad_r_w1.view_as(r_w1), grad_r_b1,
-                grad_z_w0.view_as(z_w0), grad_z_b0, grad_z_w1.view_as(z_w1), grad_bz)
+        return (None, None, None) + patch_models_backward(ctx.state, grad_reward.detach().numpy(),
+                                                          grad_z.detach().numpy())
 
 
 class PlannerFilterNet(nn.Module):

@@ -113,8 +113,11 @@ def _pad_lanes(x: np.ndarray, lanes: int) -> np.ndarray:
     return out
 
 
-def _fused_forward(ctx, reward, table, classes, height, width, k, keep):
-    """``_ValueIteration.forward`` with ``cpu_kernels``.
+def fused_forward(reward: np.ndarray, table: np.ndarray, classes: np.ndarray, height: int, width: int, k: int,
+                  keep: bool):
+    """Value iteration with ``cpu_kernels`` on numpy arrays (``_ValueIteration`` on CPU, and
+    ``direct_step``): reward (A, P, B), table (C, A, 9) C-contiguous, classes (P, B) int64 -> (Q_K (A, P, B), what
+    ``fused_backward`` needs, or None unless ``keep``).
 
     The lane (batch) dimension is padded to a multiple of ``LANE_BLOCK`` with zero rewards (class 0): every lane
     loop then runs whole vectors, with no scalar remainder (B = 100 -> 104: ~20 % faster). The padded lanes are
@@ -122,39 +125,54 @@ def _fused_forward(ctx, reward, table, classes, height, width, k, keep):
     kernels = cpu_kernels()
     num_actions, cells, batch = reward.shape
     lanes = -(-batch // LANE_BLOCK) * LANE_BLOCK
-    table_np = table.detach().numpy()
-    classes_np = _pad_lanes(classes.numpy(), lanes)
+    classes_np = _pad_lanes(classes, lanes)
     if table.shape[0] == 1:  # QMDP-Net: one kernel per action everywhere
-        kern = table_np[0].reshape(1, num_actions, 9, 1)
+        kern = table[0].reshape(1, num_actions, 9, 1)
     elif bool((classes == classes[:, :1]).all()):  # one map for the whole batch (e.g. a realistic map's scenarios)
-        kern = kernels.cell_kernels(table_np, np.ascontiguousarray(classes_np[:, :1]))  # (P, A, 9, 1)
+        kern = kernels.cell_kernels(table, np.ascontiguousarray(classes_np[:, :1]))  # (P, A, 9, 1)
     else:
-        kern = kernels.cell_kernels_blocked(table_np, classes_np)  # (P, lanes/8, A*9, 8)
-    values = np.empty((k if keep else 2, cells + 1, lanes), table_np.dtype)
+        kern = kernels.cell_kernels_blocked(table, classes_np)  # (P, lanes/8, A*9, 8)
+    values = np.empty((k if keep else 2, cells + 1, lanes), table.dtype)
     values[:, cells] = 0  # the out-of-grid row every tap outside the map reads
     values[0] = 0  # V_0 (never read: Q_1 = R)
     best = np.empty((k - 1 if keep else 1, cells, lanes), np.int8)  # one scratch row when not kept
-    q_out = np.empty((num_actions, cells, lanes), table_np.dtype)
-    kernels.vi_forward(_pad_lanes(reward.detach().numpy(), lanes), kern,
-                       neighbour_index(height, width, reward.device).numpy(), k, values, best, q_out)
-    if keep:
-        ctx.fused_state = (table_np, kern, classes_np, values, best, height, width)
-    return torch.from_numpy(q_out if lanes == batch else np.ascontiguousarray(q_out[..., :batch]))
+    q_out = np.empty((num_actions, cells, lanes), table.dtype)
+    kernels.vi_forward(_pad_lanes(reward, lanes), kern, _neighbours(height, width, False), k, values, best, q_out)
+    state = (table, kern, classes_np, values, best, height, width) if keep else None
+    return (q_out if lanes == batch else np.ascontiguousarray(q_out[..., :batch])), state
+
+
+def fused_backward(state, grad_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The backward of ``fused_forward`` (``state``: what it returned): grad_q (A, P, B) -> (grad_reward (A, P, B),
+    grad_table (C, A, 9)). The padded lanes get a zero incoming gradient."""
+    table, kern, classes_np, values, best, height, width = state
+    batch, lanes = grad_q.shape[-1], values.shape[-1]
+    grad_np = _pad_lanes(grad_q, lanes)
+    grad_reward = np.empty_like(grad_np)
+    grad_table = np.zeros(table.shape, grad_q.dtype)
+    cpu_kernels().vi_backward(grad_np, table, kern, classes_np, _neighbours(height, width, False),
+                              _neighbours(height, width, True), values, best, grad_reward, grad_table)
+    return (grad_reward if lanes == batch else np.ascontiguousarray(grad_reward[..., :batch])), grad_table
+
+
+def _neighbours(height: int, width: int, mirrored: bool) -> np.ndarray:
+    return neighbour_index(height, width, _CPU, mirrored=mirrored).numpy()
+
+
+_CPU = torch.device("cpu")
+
+
+def _fused_forward(ctx, reward, table, classes, height, width, k, keep):
+    """``_ValueIteration.forward`` with ``cpu_kernels`` (``fused_forward``)."""
+    q, state = fused_forward(reward.detach().numpy(), table.detach().numpy(), classes.numpy(), height, width, k, keep)
+    ctx.fused_state = state
+    return torch.from_numpy(q)
 
 
 def _fused_backward(ctx, grad_q):
-    """``_ValueIteration.backward`` with ``cpu_kernels``: (grad_reward, grad_table). The padded lanes of
-    ``_fused_forward`` get a zero incoming gradient."""
-    table_np, kern, classes_np, values, best, height, width = ctx.fused_state
-    batch, lanes = grad_q.shape[-1], values.shape[-1]
-    grad_np = _pad_lanes(grad_q.detach().numpy(), lanes)
-    grad_reward = np.empty_like(grad_np)
-    grad_table = torch.zeros(table_np.shape, dtype=grad_q.dtype)
-    device = grad_q.device
-    cpu_kernels().vi_backward(grad_np, table_np, kern, classes_np, neighbour_index(height, width, device).numpy(),
-                              neighbour_index(height, width, device, mirrored=True).numpy(), values, best, grad_reward,
-                              grad_table.numpy())
-    return torch.from_numpy(grad_reward if lanes == batch else np.ascontiguousarray(grad_reward[..., :batch])), grad_table
+    """``_ValueIteration.backward`` with ``cpu_kernels`` (``fused_backward``): (grad_reward, grad_table)."""
+    grad_reward, grad_table = fused_backward(ctx.fused_state, grad_q.detach().numpy())
+    return torch.from_numpy(grad_reward), torch.from_numpy(grad_table)
 
 
 class _ValueIteration(torch.autograd.Function):

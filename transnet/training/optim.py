@@ -64,8 +64,9 @@ class TF1RMSProp(torch.optim.Optimizer):
         """``clip_grad_global_norm_`` then ``step`` on this optimiser's parameters, with the same bits, in a
         handful of ops on flat buffers instead of ~10 per parameter tensor (our networks have 16 small ones,
         ~8,000 weights, and per-op overhead was ~0.6 ms of a ~10 ms training step). The gradients are copied
-        into one flat buffer and clipped there: ``p.grad`` is left unscaled. Returns the global norm before
-        clipping. Falls back to the two calls when a parameter has no gradient or there are several groups."""
+        into one flat buffer and clipped there: ``p.grad`` is left unscaled (when the gradients already are views of
+        one flat buffer in parameter order, as ``direct_step.loss_and_grad`` sets them, that buffer is cloned instead
+        of concatenating them). Returns the global norm before clipping. Falls back to the two calls when a parameter has no gradient or there are several groups."""
         params = [p for group in self.param_groups for p in group["params"]]
         if len(self.param_groups) != 1 or any(p.grad is None for p in params):
             norm = clip_grad_global_norm_(params, clip_norm)
@@ -74,7 +75,7 @@ class TF1RMSProp(torch.optim.Optimizer):
         group = self.param_groups[0]
         lr, rho, mu, eps = group["lr"], group["decay"], group["momentum"], group["epsilon"]
         ms, mom, views = self._flat_state(params)
-        g = torch.cat([p.grad.reshape(-1) for p in params])
+        g = _flat_grad(params, self._offsets)
         kernels = cpu_kernels() if g.dtype == torch.float32 and use_fused(g, ms) else None
         if kernels is not None:  # CPU: norms, clipping and the update in one kernel (~30 tensor ops fewer)
             f32 = np.float32
@@ -120,6 +121,17 @@ class TF1RMSProp(torch.optim.Optimizer):
     def set_lr(self, lr: float) -> None:
         for group in self.param_groups:
             group["lr"] = lr
+
+
+def _flat_grad(params, offsets) -> torch.Tensor:
+    """The gradients of ``params`` as one new flat tensor: a clone of the buffer they are views of when they are laid
+    out in it at ``offsets`` (the parameters' bounds), else their concatenation. Same values either way."""
+    base = params[0].grad._base
+    if (base is not None and base.dim() == 1 and base.numel() == offsets[-1] and base.is_contiguous()
+            and all(p.grad._base is base and p.grad.is_contiguous()
+                    and p.grad.storage_offset() - base.storage_offset() == offsets[i] for i, p in enumerate(params))):
+        return base.clone()
+    return torch.cat([p.grad.reshape(-1) for p in params])
 
 
 def global_norm(tensors) -> torch.Tensor:

@@ -182,15 +182,24 @@ class Trainer:
                 "obs": torch.from_numpy(b.obs).to(dev), "labels": torch.from_numpy(b.labels).to(dev),
                 "weights": torch.from_numpy(b.weights).to(dev)}
 
-    def _forward(self, model, batches: dict, i: int, belief: torch.Tensor):
-        """One block of B streams: (summed weighted CE, new belief (B,H,W))."""
+    def _block_args(self, batches: dict, i: int, belief: torch.Tensor) -> tuple:
+        """The network inputs of block i: (image, goal, b0, isstart, actions, obs, belief)."""
         traj = batches["traj"][i]
         B = traj.shape[0]
         H, W = self.data.shape
         image = self.images[batches["image"][i]]
         # the goal map: F.one_hot's value checks (a min/max and two host syncs) cost more than this scatter
         goal = image.new_zeros(B, H * W).scatter_(1, self.goals[traj].view(B, 1), 1.0).view(B, H, W)
-        args = (image, goal, self.b0[traj], batches["isstart"][i], batches["actions"][i], batches["obs"][i], belief)
+        return image, goal, self.b0[traj], batches["isstart"][i], batches["actions"][i], batches["obs"][i], belief
+
+    def _forward(self, model, batches: dict, i: int, belief: torch.Tensor, direct: bool = False):
+        """One block of B streams: (summed weighted CE, new belief (B,H,W)). ``direct``: by ``direct_step.block_loss``
+        (no gradients; the same bits as ``forward_loss``)."""
+        args = self._block_args(batches, i, belief)
+        if direct:
+            from transnet.models import direct_step  # lazy, as build_model above
+
+            return direct_step.block_loss(model, *args, batches["labels"][i], batches["weights"][i])
         if hasattr(model, "forward_loss"):  # PlannerFilterNet: the policy head and the loss fused on CPU
             return model.forward_loss(*args, batches["labels"][i], batches["weights"][i])
         from transnet.models.network import weighted_cross_entropy  # lazy, as build_model above
@@ -202,13 +211,16 @@ class Trainer:
         """Mean weighted CE over the validation pass. Like the training loss, padding inside a
         trajectory's last block counts in the denominator; idle streams at the end of the pass
         (no trajectory left) do not, so the two losses are on the same scale."""
+        from transnet.models import direct_step  # lazy, as build_model above
+
         model.eval()
         B = feed["actions"].shape[1]
         belief = torch.zeros(B, *self.data.shape, device=self.device)  # its own buffer, fresh each time
         total = torch.zeros((), dtype=torch.float64, device=self.device)
+        direct = direct_step.supported(model, self.images)
         with torch.no_grad():
             for i in range(n):
-                s, belief = self._forward(model, feed, i, belief)
+                s, belief = self._forward(model, feed, i, belief, direct)
                 total += s
         return float(total) / entries
 
@@ -329,11 +341,19 @@ class Trainer:
                 lr_used, decays_used = schedule.lr, schedule.n_decays
                 model.train()
                 total = torch.zeros((), dtype=torch.float64, device=self.device)
+                # CPU: the loss and the gradients by direct calls, no autograd graph (direct_step; the same bits)
+                from transnet.models import direct_step  # lazy, as build_model above
+
+                direct = direct_step.supported(model, self.images)
                 for i in range(n):
-                    s, belief = self._forward(model, batches, i, belief)
-                    loss = s / (B * T)  # padded entries count in the denominator [QN]
-                    opt.zero_grad(set_to_none=True)
-                    loss.backward()
+                    if direct:
+                        loss, belief = direct_step.loss_and_grad(model, *self._block_args(batches, i, belief),
+                                                                 batches["labels"][i], batches["weights"][i], B * T)
+                    else:
+                        s, belief = self._forward(model, batches, i, belief)
+                        loss = s / (B * T)  # padded entries count in the denominator [QN]
+                        opt.zero_grad(set_to_none=True)
+                        loss.backward()
                     opt.clipped_step(cfg.clip_norm)  # clip_grad_global_norm_ + step, same bits, fewer ops
                     belief = belief.detach()  # carried across blocks without gradient
                     total += loss.detach()
