@@ -44,7 +44,9 @@ class _FlatGrads:
     """One flat buffer for the gradients of all parameters, in ``net.parameters()`` order, and a view of it per
     parameter (what ``.grad`` is set to): ``TF1RMSProp.clipped_step`` then takes the buffer as it is instead of
     concatenating 16 tensors. Made once per network (``for_net``; walking the modules for their parameters and
-    slicing the views costs ~0.5 ms) and reused by every step, which overwrites every entry."""
+    slicing the views costs ~0.5 ms) and reused by every step, which overwrites every entry. Kept per network object
+    and rebuilt when the dtype changes; it relies on the parameters being updated in place (the optimiser,
+    ``load_state_dict`` and ``Module.to`` do), never replaced by new ``Parameter`` objects."""
 
     _cache: "weakref.WeakKeyDictionary[torch.nn.Module, _FlatGrads]" = weakref.WeakKeyDictionary()
 

@@ -388,7 +388,8 @@ class PlannerFilterNet(nn.Module):
                      weights: torch.Tensor, k: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The training loss of one BPTT block: ``forward`` then sum_{b,t} weights[b, t] * CE(logits[b, t],
         labels[b, t]) (labels (B, T) long a_{t+1}, weights (B, T): 0 for padding). -> (that sum (), belief after
-        the last step (B, H, W), detached). On CPU the policy head and the loss are one fused node (``_PolicyLoss``)."""
+        the last step (B, H, W), detached). On CPU the policy head and the loss are one fused node (``_PolicyLoss``).
+        The trainer's CPU step computes this and its gradients without autograd (``direct_step``, the same bits)."""
         q, last = self._block(image, goal, b0, isstart, actions, obs, belief, k)
         num_actions = q.shape[-1]
         q_rows, labels, weights = q.reshape(-1, num_actions), labels.reshape(-1), weights.reshape(-1)
