@@ -3,7 +3,8 @@
     python benchmarks/bench_models.py [--threads 1 2] [--steps 30] [--device cpu]
 
 One step = forward over a BPTT block + cross-entropy + backward + global-norm clipping + RMSProp step
-(the trainer's ``TF1RMSProp``), at batch 100, BPTT 4, K = 30 on 10x10 grids (SPEC §5). The reference is TransNet as the paper describes
+(the trainer's ``TF1RMSProp``); for our networks on the fused CPU kernels the forward and backward are the trainer's
+``direct_step.loss_and_grad`` (no autograd graph, the same bits), at batch 100, BPTT 4, K = 30 on 10x10 grids (SPEC §5). The reference is TransNet as the paper describes
 its implementation [P §3.2]: every cell convolved with all A*|C| kernels (``conv2d``), then masked
 with the class one-hot and summed, with PyTorch's autograd; f_R and f_Z as ``conv2d`` layers. It uses
 our TransNet's weights, and the script checks that it computes the same logits.
@@ -29,7 +30,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
-from transnet.models import ModelConfig, build_model
+from transnet.models import ModelConfig, build_model, direct_step
 from transnet.models.transition import class_map
 from transnet.training.optim import TF1RMSProp
 
@@ -105,6 +106,7 @@ class Timer:
         self.model, self.device = model, device
         *self.inputs, self.labels = batch
         self.inputs = list(self.inputs)
+        self.weights = torch.ones(self.labels.shape, device=device)
         self.opt = TF1RMSProp(model.parameters(), lr=1e-3, decay=0.9, epsilon=1e-10)
         self.times, self.cpu = [], []
 
@@ -112,10 +114,14 @@ class Timer:
         if self.device.type == "cuda":
             torch.cuda.synchronize()
         t0, c0 = time.perf_counter(), time.process_time()
-        logits, belief = self.model(*self.inputs)
-        loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), self.labels.reshape(-1))
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
+        if direct_step.supported(self.model, *self.inputs):  # what the trainer runs: mean CE, no autograd graph
+            _, belief = direct_step.loss_and_grad(self.model, *self.inputs, self.labels, self.weights,
+                                                  self.labels.numel())
+        else:
+            logits, belief = self.model(*self.inputs)
+            loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), self.labels.reshape(-1))
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
         self.opt.clipped_step(1.0)  # clip_grad_global_norm_ + step, as the trainer
         if self.device.type == "cuda":
             torch.cuda.synchronize()
