@@ -9,7 +9,8 @@ of ``generate --split train --envs 2000 --per-env 5 --seed 0`` (made once with t
 in ``--data-dir``), both networks, ``--threads`` torch threads. The baseline revision is checked out
 into a temporary ``git worktree`` (removed at the end). Each (domain, network) runs ``--rounds`` times
 per tree, the two trees alternating (baseline first in even rounds, the working tree first in odd
-ones), so that both meet the same phases of a shared machine. A run trains 1 + ``--epochs`` epochs
+ones), so that both meet the same phases of a shared machine; within a round the networks take turns too (in
+reverse order in odd rounds), so that the TransNet / QMDP-Net ratio compares runs as close in time. A run trains 1 + ``--epochs`` epochs
 from scratch (seed 0); the first, which also compiles or loads the numba kernels, is not counted. The
 figures are the medians of the counted epochs (``seconds`` of ``log.csv``, which times training +
 validation of an epoch and nothing else).
@@ -229,14 +230,18 @@ def main() -> None:
             gemm0 = probes["baseline"]["gemm_gflops"]
         results: dict[tuple[str, str], dict[str, list[float]]] = {}
         for domain in args.domains:
+            # each round runs every (network, tree) pair of the domain once, so that the TransNet / QMDP-Net ratio
+            # compares runs as close in time as the speed-ups do (a shared VM's speed drifts by 10-20 % over minutes)
             for model in args.models:
-                times = {name: [] for name in trees}
-                for r in range(args.rounds):
-                    order = ["baseline", "new"] if r % 2 == 0 else ["new", "baseline"]
+                results[(domain, model)] = {name: [] for name in trees}
+            for r in range(args.rounds):
+                order = ["baseline", "new"] if r % 2 == 0 else ["new", "baseline"]
+                for model in (args.models if r % 2 == 0 else args.models[::-1]):
                     for name in order:
-                        times[name] += train_epochs(trees[name], datasets[domain], model, args.epochs, args.threads,
-                                                    scratch)
-                results[(domain, model)] = times
+                        results[(domain, model)][name] += train_epochs(trees[name], datasets[domain], model,
+                                                                       args.epochs, args.threads, scratch)
+            for model in args.models:
+                times = results[(domain, model)]
                 b, n = statistics.median(times["baseline"]), statistics.median(times["new"])
                 print(f"  {domain:9s} {model:9s} baseline {b:6.3f} s/epoch  new {n:6.3f} s/epoch  "
                       f"baseline/new {b / n:5.2f}", flush=True)

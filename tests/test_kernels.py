@@ -10,7 +10,7 @@ from transnet.errors import TransnetError
 from transnet.models import ModelConfig, build_model
 from transnet.models import backend as kernel_backend
 from transnet.models.belief_filter import filter_and_act, filter_beliefs
-from transnet.models.patches import distinct_patches, gather_columns, patch_columns
+from transnet.models.patches import distinct_patches, distinct_rows, gather_columns, patch_columns
 from transnet.models.transition import class_map
 from transnet.models.value_iteration import value_iteration
 from test_models import random_maps  # tests/ is on sys.path (pytest prepends a test file's directory)
@@ -164,31 +164,41 @@ def test_fused_filter_gradcheck(exact):
         tuple(x.clone().requires_grad_() for x in (table, b0, z_obs)))
 
 
-def filter_and_act_reference(table, classes, b0, actions, z_cm, w_obs, q_cm, exact):
-    """``filter_and_act`` written with tensor ops: Z_t, the tensor-op filter, then sum_s Q(s, a) b_t(s)."""
+def filter_and_act_reference(table, classes, b0, actions, z_rows, inverse, w_kinds, obs_index, q_cm, exact):
+    """``filter_and_act`` written with tensor ops: Z_t at every cell from f_Z per patch and f_O per observation,
+    the tensor-op filter, then sum_s Q(s, a) b_t(s)."""
     batch, height, width = b0.shape
+    z_cm = z_rows[:, inverse.t()]  # (O, P, B)
+    w_obs = w_kinds[obs_index]  # (B, T, O)
     z_obs = torch.einsum("bto,opb->btp", w_obs, z_cm).reshape(batch, -1, height, width)
     beliefs = filter_beliefs(table, classes, b0, actions, z_obs, exact=exact, backend="tensor")
     return torch.einsum("btp,apb->bta", beliefs.reshape(batch, beliefs.shape[1], -1), q_cm), beliefs[:, -1]
 
 
 def filter_and_act_inputs(num_classes, seed, **kw):
+    """(table, classes, b0, actions, z_rows (17, U), inverse (B, P), w_kinds (K, 17), obs_index (B, T), q_cm): U
+    patches and K observations, each cell and step reading one at random (some shared, some unused)."""
     table, classes, b0, actions, _ = filter_inputs(num_classes, seed, **kw)
     g = torch.Generator().manual_seed(seed + 100)
     batch, height, width = b0.shape
-    z_cm = torch.rand(17, height * width, batch, generator=g, dtype=b0.dtype)
-    w_obs = torch.softmax(torch.randn(batch, actions.shape[1], 17, generator=g, dtype=b0.dtype), -1)
+    steps = actions.shape[1]
+    units, kinds = max(3, batch * height * width // 3), 5
+    z_rows = torch.rand(17, units, generator=g, dtype=b0.dtype)
+    inverse = torch.randint(0, units, (batch, height * width), generator=g)
+    w_kinds = torch.softmax(torch.randn(kinds, 17, generator=g, dtype=b0.dtype), -1)
+    obs_index = torch.randint(0, kinds, (batch, steps), generator=g)
     q_cm = torch.randn(5, height * width, batch, generator=g, dtype=b0.dtype)
-    return table, classes, b0, actions, z_cm, w_obs, q_cm
+    return table, classes, b0, actions, z_rows, inverse, w_kinds, obs_index, q_cm
 
 
 @pytest.mark.parametrize("exact", [False, True])
 @pytest.mark.parametrize("num_classes", [1, 16])
 def test_fused_filter_and_act_matches_tensor_ops(num_classes, exact):
     # the training forward's fused filter + observation weighting + policy contraction, values and all gradients
-    table, classes, b0, actions, z_cm, w_obs, q_cm = filter_and_act_inputs(num_classes, seed=5 + num_classes + exact)
-    leaves = [t.clone().requires_grad_() for t in (table, b0, z_cm, w_obs, q_cm)]
-    args = lambda l: (l[0], classes, l[1], actions, l[2], l[3], l[4])  # noqa: E731
+    table, classes, b0, actions, z_rows, inverse, w_kinds, obs_index, q_cm = filter_and_act_inputs(
+        num_classes, seed=5 + num_classes + exact)
+    leaves = [t.clone().requires_grad_() for t in (table, b0, z_rows, w_kinds, q_cm)]
+    args = lambda l: (l[0], classes, l[1], actions, l[2], inverse, l[3], obs_index, l[4])  # noqa: E731
     upstream = torch.randn(b0.shape[0], actions.shape[1], 5, generator=torch.Generator().manual_seed(1),
                            dtype=torch.float64)
     fused, last = filter_and_act(*args(leaves), exact=exact)
@@ -201,11 +211,11 @@ def test_fused_filter_and_act_matches_tensor_ops(num_classes, exact):
 
 
 def test_fused_filter_and_act_gradcheck():
-    table, classes, b0, actions, z_cm, w_obs, q_cm = filter_and_act_inputs(16, seed=2, batch=2, height=3, width=4,
-                                                                          steps=3)
+    table, classes, b0, actions, z_rows, inverse, w_kinds, obs_index, q_cm = filter_and_act_inputs(
+        16, seed=2, batch=2, height=3, width=4, steps=3)
     assert torch.autograd.gradcheck(
-        lambda t, b, z, w, q: filter_and_act(t, classes, b, actions, z, w, q)[0],
-        tuple(x.clone().requires_grad_() for x in (table, b0, z_cm, w_obs, q_cm)))
+        lambda t, b, z, w, q: filter_and_act(t, classes, b, actions, z, inverse, w, obs_index, q)[0],
+        tuple(x.clone().requires_grad_() for x in (table, b0, z_rows, w_kinds, q_cm)))
 
 
 def test_fused_filter_and_act_is_bitwise_repeatable():
@@ -216,6 +226,17 @@ def test_fused_filter_and_act_is_bitwise_repeatable():
         out, last = filter_and_act(*leaves)
         runs.append((out, last, *torch.autograd.grad(out.square().sum(), [t for t in leaves if t.requires_grad])))
     assert all(torch.equal(a, b) for a, b in zip(*runs))
+
+
+def test_distinct_rows():
+    g = torch.Generator().manual_seed(0)
+    bits = torch.randint(0, 2, (400, 4), generator=g).double()
+    rows, inverse = distinct_rows(bits)
+    assert rows.shape[0] == len({tuple(r) for r in bits.tolist()}) <= 16
+    assert torch.equal(rows[inverse], bits) and rows.dtype == bits.dtype
+    noisy = bits * 0.5 + 0.25  # not bits: the generic path
+    rows, inverse = distinct_rows(noisy)
+    assert torch.equal(rows[inverse], noisy)
 
 
 def test_network_gives_the_same_logits_and_gradients_with_either_backend(monkeypatch):

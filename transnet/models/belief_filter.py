@@ -74,33 +74,46 @@ class _FusedFilter(torch.autograd.Function):
                 grad_z.permute(2, 0, 1).contiguous(), None, None, None)
 
 
-def filter_policy_forward(table, classes, b0, actions, z_cm, w_obs, q_cm, height, width, exact):
+def filter_policy_forward(table, classes, b0, actions, z_rows, inverse, w_kinds, obs_index, q_cm, height, width,
+                          exact):
     """A training block's observation weighting, filter and policy contraction with ``cpu_kernels`` on numpy arrays
     (``_FusedFilterPolicy`` and ``direct_step``): table (C, A, 9); classes (B, P) int64; b0 (B, P); actions (B, T)
-    int64; z_cm (O, P, B) f_Z; w_obs (B, T, O) f_O(o_t); q_cm (A, P, B) Q_K, all C-contiguous -> (policy (T, A, B)
-    = sum_s Q_K(s, .) b_t(s), b_T (B, P), what ``filter_policy_backward`` needs)."""
+    int64; z_rows (O, U) f_Z on the block's distinct patches and inverse (B, P) int64 the patch of each cell;
+    w_kinds (K, O) f_O of the block's distinct observations and obs_index (B, T) int64 the observation of each step;
+    q_cm (A, P, B) Q_K, all C-contiguous -> (policy (T, A, B) = sum_s Q_K(s, .) b_t(s), b_T (B, P), what
+    ``filter_policy_backward`` needs).
+
+    Z_t(s) = sum_o f_O(o_t)_o f_Z(s)_o depends on the lane and step only through o_t (K <= 16 distinct 4-bit
+    observations in a block) and on the cell only through its patch, so it is the (K, U) product w_kinds @ z_rows
+    (one small GEMM) read at (o_t, patch(s)): a gather instead of O = 17 multiply-adds per (step, cell, lane), and
+    the backward's sums over the lanes and cells become one scatter onto that (K, U) table and two GEMMs."""
     kernels = cpu_kernels()
     batch, cells = classes.shape
     steps = actions.shape[1]
-    dtype = z_cm.dtype
+    dtype = z_rows.dtype
     flat, num_actions, classes_cm, nb, actions_cm, beliefs, pred, sums = _cell_major_inputs(
         table, classes, b0, actions, height, width, dtype)
-    w_cm = np.ascontiguousarray(w_obs.transpose(1, 2, 0))  # (T, O, B)
+    kinds_t, rows_t = torch.from_numpy(w_kinds), torch.from_numpy(z_rows)
+    obs_table = torch.mm(kinds_t, rows_t).numpy()  # (K, U)
+    inverse_cm = np.ascontiguousarray(inverse.T)  # (P, B)
+    obs_cm = np.ascontiguousarray(obs_index.T)  # (T, B)
     z_obs = np.empty((steps, cells, batch), dtype)
-    kernels.weigh_observations(w_cm, z_cm, z_obs)
+    kernels.gather_observations(obs_table, obs_cm, inverse_cm, z_obs)
     kernels.filter_forward(flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums)
     policy = np.empty((steps, q_cm.shape[0], batch), dtype)
     kernels.policy_forward(q_cm, beliefs, policy)
     last = np.ascontiguousarray(beliefs[steps, :cells].T)
-    state = (flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums, w_cm, z_cm, q_cm)
+    state = (flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums, kinds_t, rows_t,
+             obs_cm, inverse_cm, q_cm)
     return policy, last, state
 
 
 def filter_policy_backward(state, grad_policy):
     """The backward of ``filter_policy_forward``: grad_policy (T, A, B) C-contiguous -> (grad_flat (9, C*A) of the
-    table in the kernels' layout, column c*A + a; grad_b0 (P+1, B), row P scratch; grad_z (O, P, B); grad_w (T, O, B);
-    grad_q (A, P, B)), numpy."""
-    flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums, w_cm, z_np, q_np = state
+    table in the kernels' layout, column c*A + a; grad_b0 (P+1, B), row P scratch; grad_z (O, U) of z_rows; grad_w
+    (K, O) of w_kinds; grad_q (A, P, B)), numpy."""
+    (flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums, kinds_t, rows_t, obs_cm,
+     inverse_cm, q_np) = state
     kernels = cpu_kernels()
     steps, cells, batch = pred.shape
     dtype = grad_policy.dtype
@@ -112,25 +125,28 @@ def filter_policy_backward(state, grad_policy):
     grad_b0 = np.empty((cells + 1, batch), dtype)
     kernels.filter_backward(grad_beliefs, flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact,
                             pred, sums, grad_flat, grad_zobs, grad_b0)
-    grad_w = np.empty(w_cm.shape, dtype)
-    grad_z = np.empty(z_np.shape, dtype)
-    kernels.weigh_observations_backward(grad_zobs, w_cm, z_np, grad_w, grad_z)
+    grad_table = torch.empty(kinds_t.shape[0], rows_t.shape[1], dtype=rows_t.dtype)  # (K, U)
+    kernels.scatter_observations(grad_zobs, obs_cm, inverse_cm, grad_table.numpy())
+    grad_w = torch.mm(grad_table, rows_t.t()).numpy()  # (K, O)
+    grad_z = torch.mm(kinds_t.t(), grad_table).numpy()  # (O, U)
     return grad_flat, grad_b0, grad_z, grad_w, grad_q
 
 
 class _FusedFilterPolicy(torch.autograd.Function):
     """The filter of a BPTT block with the observation weighting before it and the policy's Q-belief contraction
-    after it, all cell-major in one Function (``network.forward`` on CPU): the two batched matmuls and the layout
-    copies around them (~10 tensor ops and their autograd nodes) become four lane-vectorised passes
-    (``filter_policy_forward``/``filter_policy_backward``)."""
+    after it, all cell-major in one Function (``network.forward`` on CPU): the batched matmuls and the layout copies
+    around them (~10 tensor ops and their autograd nodes) become a gather from the (observation, patch) table, the
+    filter and the policy's lane-vectorised passes (``filter_policy_forward``/``filter_policy_backward``)."""
 
     @staticmethod
-    def forward(ctx, table, classes, b0, actions, z_cm, w_obs, q_cm, height, width, exact):
-        # table (C, A, 9); classes (B, P) long; b0 (B, P); actions (B, T) long; z_cm (O, P, B) f_Z; w_obs (B, T, O)
-        # f_O(o_t); q_cm (A, P, B) Q_K -> (policy (B, T, A) = sum_s Q_K(s, .) b_t(s), b_T (B, P) not differentiable)
+    def forward(ctx, table, classes, b0, actions, z_rows, inverse, w_kinds, obs_index, q_cm, height, width, exact):
+        # table (C, A, 9); classes (B, P) long; b0 (B, P); actions (B, T) long; z_rows (O, U) f_Z per patch;
+        # inverse (B, P) long; w_kinds (K, O) f_O per distinct observation; obs_index (B, T) long; q_cm (A, P, B)
+        # Q_K -> (policy (B, T, A) = sum_s Q_K(s, .) b_t(s), b_T (B, P) not differentiable)
         policy, last, state = filter_policy_forward(
-            table.detach().numpy(), classes.numpy(), b0.detach().numpy(), actions.numpy(), z_cm.detach().numpy(),
-            w_obs.detach().numpy(), q_cm.detach().numpy(), height, width, exact)
+            table.detach().numpy(), classes.numpy(), b0.detach().numpy(), actions.numpy(), z_rows.detach().numpy(),
+            inverse.numpy(), w_kinds.detach().numpy(), obs_index.numpy(), q_cm.detach().numpy(), height, width,
+            exact)
         last = torch.from_numpy(last)
         ctx.mark_non_differentiable(last)
         if any(ctx.needs_input_grad):
@@ -141,27 +157,30 @@ class _FusedFilterPolicy(torch.autograd.Function):
     def backward(ctx, grad_policy, _grad_last):
         grad_flat, grad_b0, grad_z, grad_w, grad_q = filter_policy_backward(
             ctx.state, grad_policy.permute(1, 2, 0).contiguous().numpy())
-        num_actions, cells = ctx.state[1], grad_z.shape[1]
+        num_actions, cells = ctx.state[1], grad_q.shape[1]
         grad_table = torch.from_numpy(grad_flat).view(9, -1, num_actions).permute(1, 2, 0)  # (C, A, 9)
-        return (grad_table, None, torch.from_numpy(grad_b0[:cells].T), None, torch.from_numpy(grad_z),
-                torch.from_numpy(grad_w).permute(2, 0, 1), torch.from_numpy(grad_q), None, None, None)
+        return (grad_table, None, torch.from_numpy(grad_b0[:cells].T), None, torch.from_numpy(grad_z), None,
+                torch.from_numpy(grad_w), None, torch.from_numpy(grad_q), None, None, None)
 
 
 def filter_and_act(table: torch.Tensor, classes: torch.Tensor, b0: torch.Tensor, actions: torch.Tensor,
-                   z_cm: torch.Tensor, w_obs: torch.Tensor, q_cm: torch.Tensor,
-                   exact: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+                   z_rows: torch.Tensor, inverse: torch.Tensor, w_kinds: torch.Tensor, obs_index: torch.Tensor,
+                   q_cm: torch.Tensor, exact: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """A training block's filter and policy contraction on CPU (fused kernels only; ``network.forward``):
 
-        Z_t = sum_o w_obs[:, t, o] Z_o;  b_1..b_T = filter_beliefs(table, classes, b0, actions, Z);
-        q_t(a) = sum_s Q_K(s, a) b_t(s)
+        Z_t(s) = sum_o w_kinds[obs_index[:, t], o] z_rows[o, inverse[:, s]];
+        b_1..b_T = filter_beliefs(table, classes, b0, actions, Z);  q_t(a) = sum_s Q_K(s, a) b_t(s)
 
-    table (C, A, 9); classes (B, H, W) long; b0 (B, H, W); actions (B, T) long; z_cm (O, H*W, B); w_obs (B, T, O);
-    q_cm (A, H*W, B) -> (q (B, T, A), b_T (B, H, W) detached). Differentiable in table, b0, z_cm, w_obs and q_cm."""
+    table (C, A, 9); classes (B, H, W) long; b0 (B, H, W); actions (B, T) long; z_rows (O, U) f_Z on the distinct
+    patches and inverse (B, H*W) long the patch of each cell (``patches.distinct_patches``); w_kinds (K, O) f_O on
+    the distinct observations and obs_index (B, T) long the observation of each step (``patches.distinct_rows``);
+    q_cm (A, H*W, B) -> (q (B, T, A), b_T (B, H, W) detached). Differentiable in table, b0, z_rows, w_kinds, q_cm."""
     batch, height, width = b0.shape
     out, last = _FusedFilterPolicy.apply(table.contiguous(), classes.reshape(batch, -1).long().contiguous(),
                                          b0.reshape(batch, -1).contiguous(), actions.long().contiguous(),
-                                         z_cm.contiguous(), w_obs.contiguous(), q_cm.contiguous(), height, width,
-                                         bool(exact))
+                                         z_rows.contiguous(), inverse.reshape(batch, -1).long().contiguous(),
+                                         w_kinds.contiguous(), obs_index.long().contiguous(), q_cm.contiguous(),
+                                         height, width, bool(exact))
     return out, last.view(batch, height, width)
 
 

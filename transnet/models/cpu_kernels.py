@@ -9,8 +9,9 @@ their autograd nodes, not by arithmetic: fused, a training step takes about half
 * ``vi_forward``/``vi_backward``/``cell_kernels``: ``value_iteration`` (its docstring has the maths and
   the summation-by-parts backward). Per iteration one pass over the cells instead of 6-10 ops.
 * ``filter_forward``/``filter_backward``: ``belief_filter.filter_beliefs`` over a BPTT block.
-* ``weigh_observations``/``policy_forward`` and their backwards: the observation weighting Z_t before the filter
-  and the policy's Q-belief sum after it (``belief_filter.filter_and_act``, the training forward).
+* ``gather_observations``/``policy_forward`` and their backwards: the observation weighting Z_t before the filter
+  (read from a table over the block's distinct observations and patches) and the policy's Q-belief sum after it
+  (``belief_filter.filter_and_act``, the training forward).
 * ``distinct_patch_rows``: ``patches.distinct_patches`` with a hash table instead of a sort.
 * ``gather_columns``/``scatter_add_columns``: ``patches.gather_columns`` (f_R and f_Z of the distinct patches
   gathered back to every cell) and its backward.
@@ -926,6 +927,40 @@ def distinct_patch_rows(x):  # pragma: no cover - compiled
     return True, patches, inverse.reshape(batch, cells)
 
 
+@kernel
+def distinct_bit_rows(x):  # pragma: no cover - compiled
+    """``patches.distinct_rows`` for rows of bits: x (N, F) float with F <= 16 -> (ok, rows (K, F) in x's dtype,
+    inverse (N,) int64), the distinct rows in ascending order of their bits as an integer (column f = bit f). ok is
+    False when an entry is neither 0 nor 1 (the caller then takes the general path)."""
+    num, feats = x.shape
+    keys = np.empty(num, np.int64)
+    for i in range(num):
+        key = 0
+        for f in range(feats):
+            v = x[i, f]
+            if v == 1:
+                key |= 1 << f
+            elif v != 0:  # also NaN
+                return False, np.empty((0, feats), x.dtype), keys
+        keys[i] = key
+    rank = np.full(1 << feats, -1, np.int64)
+    for i in range(num):
+        rank[keys[i]] = 0
+    kinds = 0
+    for key in range(1 << feats):  # ascending keys: the order of ``torch.unique``
+        if rank[key] == 0:
+            rank[key] = kinds
+            kinds += 1
+    rows = np.zeros((kinds, feats), x.dtype)
+    for key in range(1 << feats):
+        if rank[key] >= 0:
+            for f in range(feats):
+                rows[rank[key], f] = (key >> f) & 1
+    for i in range(num):
+        keys[i] = rank[keys[i]]
+    return True, rows, keys
+
+
 # -- gathering patch results back to the cells ----------------------------------------------------
 
 
@@ -1019,17 +1054,15 @@ def reward_model_backward5(grad_reward, index, patches, w1, hidden, grad_w0t, gr
 
 
 @kernel
-def observation_model_backward(grad_z, index, patches, sig, z_t, total, grad_wz, grad_bz):  # pragma: no cover
-    """Backward of f_Z, z = s / (sum_o s + 1e-8) with s = sigmoid(Wz x + bz) on the distinct patches, and of its
-    gather to the cells: grad_z (O, X), index (X,), patches (U, F) (f_Z reads the first Fz columns), sig, z_t (O, U)
-    and total (1, U) as the forward kept them -> grad_wz (O, Fz), grad_bz (O,) (written). The cells' gradients are
-    summed onto the patches as ``scatter_add_columns`` sums them; then per patch, the tensor path's element-wise
-    chain (dL/dz -> dL/ds -> dL/dpre) in its order, with the weight gradient skipping zero entries (exact): one
-    pass instead of ~8 tensor ops on (O, U) arrays."""
+def observation_model_backward(g_z, patches, sig, z_t, total, grad_wz, grad_bz):  # pragma: no cover
+    """Backward of f_Z, z = s / (sum_o s + 1e-8) with s = sigmoid(Wz x + bz) on the distinct patches: g_z (U, O) =
+    dL/dz per patch, patches (U, F) (f_Z reads the first Fz columns), sig, z_t (O, U) and total (1, U) as the forward
+    kept them -> grad_wz (O, Fz), grad_bz (O,) (written). Per patch, the tensor path's element-wise chain (dL/dz ->
+    dL/ds -> dL/dpre) in its order, with the weight gradient skipping zero entries (exact): one pass instead of ~8
+    tensor ops on (O, U) arrays."""
     num_obs, zfeats = grad_wz.shape
     units = patches.shape[0]
     dtype = sig.dtype
-    g_z = _patch_sums(grad_z, index, units)  # (U, O)
     grad_wz[:] = 0
     grad_bz[:] = 0
     zero = np.zeros(1, dtype)[0]
@@ -1052,54 +1085,33 @@ def observation_model_backward(grad_z, index, patches, sig, z_t, total, grad_wz,
 
 
 @kernel
-def weigh_observations(w, z, out):  # pragma: no cover - compiled
-    """out (T, P, B) = Z_t(p) = sum_o w[t, o] * z[o, p]: w (T, O, B) = f_O(o_t), z (O, P, B) = f_Z.
-
-    Summed o = 0, 1, .. in turn, eight channels per pass over the lanes (O = 17: 1 + 8 + 8), each pass keeping the
-    partial sum in a register: a pass per channel read and wrote the output row 17 times (280 -> 233 µs at
-    T 4, O 17, P 100, B 100). The same sums in the same order: the same bits."""
-    steps, num_obs, batch = w.shape
-    cells = z.shape[1]
+def gather_observations(table, obs_index, inverse, out):  # pragma: no cover - compiled
+    """out (T, P, B) = table[obs_index[t, b], inverse[p, b]]: Z_t at every cell of every lane, read from the (K, U)
+    table of sum_o f_O(o_k)_o f_Z(patch u)_o over the K distinct observations and U distinct patches of the block.
+    obs_index (T, B) and inverse (P, B) int64."""
+    steps, cells, batch = out.shape
     for t in range(steps):
+        kind = obs_index[t]
         for p in range(cells):
+            inv, dst = inverse[p], out[t, p]
             for b in range(batch):
-                out[t, p, b] = w[t, 0, b] * z[0, p, b]
-            o = 1
-            while o + 8 <= num_obs:
-                for b in range(batch):
-                    acc = out[t, p, b] + w[t, o, b] * z[o, p, b]
-                    acc += w[t, o + 1, b] * z[o + 1, p, b]
-                    acc += w[t, o + 2, b] * z[o + 2, p, b]
-                    acc += w[t, o + 3, b] * z[o + 3, p, b]
-                    acc += w[t, o + 4, b] * z[o + 4, p, b]
-                    acc += w[t, o + 5, b] * z[o + 5, p, b]
-                    acc += w[t, o + 6, b] * z[o + 6, p, b]
-                    out[t, p, b] = acc + w[t, o + 7, b] * z[o + 7, p, b]
-                o += 8
-            while o < num_obs:
-                for b in range(batch):
-                    out[t, p, b] += w[t, o, b] * z[o, p, b]
-                o += 1
+                dst[b] = table[kind[b], inv[b]]
 
 
 @kernel
-def weigh_observations_backward(grad_out, w, z, grad_w, grad_z):  # pragma: no cover - compiled
-    """Backward of ``weigh_observations``: grad_out (T, P, B) -> grad_w (T, O, B), grad_z (O, P, B) (written)."""
-    steps, num_obs, batch = w.shape
-    cells = z.shape[1]
-    grad_w[:] = 0
-    for o in range(num_obs):
+def scatter_observations(grad, obs_index, inverse, out):  # pragma: no cover - compiled
+    """The backward of ``gather_observations``: out (K, U) = the sum of grad (T, P, B) over the entries that read
+    each table entry (written), summed t, p, b in turn."""
+    for k in range(out.shape[0]):
+        for u in range(out.shape[1]):
+            out[k, u] = 0
+    steps, cells, batch = grad.shape
+    for t in range(steps):
+        kind = obs_index[t]
         for p in range(cells):
-            z_row, gz_row = z[o, p], grad_z[o, p]
-            g_row, w_row, gw_row = grad_out[0, p], w[0, o], grad_w[0, o]
+            inv, g = inverse[p], grad[t, p]
             for b in range(batch):
-                gz_row[b] = w_row[b] * g_row[b]
-                gw_row[b] += z_row[b] * g_row[b]
-            for t in range(1, steps):
-                g_row, w_row, gw_row = grad_out[t, p], w[t, o], grad_w[t, o]
-                for b in range(batch):
-                    gz_row[b] += w_row[b] * g_row[b]
-                    gw_row[b] += z_row[b] * g_row[b]
+                out[kind[b], inv[b]] += g[b]
 
 
 @kernel

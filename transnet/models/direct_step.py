@@ -28,7 +28,7 @@ from transnet.models.backend import use_fused
 from transnet.models.belief_filter import filter_policy_backward, filter_policy_forward
 from transnet.models.network import (PlannerFilterNet, patch_models_backward, patch_models_forward,
                                      policy_loss_backward, policy_loss_forward)
-from transnet.models.patches import distinct_patches
+from transnet.models.patches import distinct_patches, distinct_rows
 from transnet.models.transition import TransitionModel
 from transnet.models.value_iteration import fused_backward, fused_forward
 
@@ -71,7 +71,7 @@ class _FlatGrads:
 
 def _obs_weights(f_o: torch.nn.Module, bits: torch.Tensor):
     """f_O forward as ``ObservationWeights.forward`` computes it (``nn.Linear`` on 2-D input is this ``addmm``):
-    bits (N, 4) -> (w (N, O), h (N, O) the tanh layer)."""
+    bits (K, 4) the block's distinct observations -> (w (K, O), h (K, O) the tanh layer)."""
     h = torch.tanh(torch.addmm(f_o.fc0.bias, bits, f_o.fc0.weight.t()))
     return torch.softmax(torch.addmm(f_o.fc1.bias, h, f_o.fc1.weight.t()), dim=-1), h
 
@@ -119,14 +119,15 @@ def _forward(net: PlannerFilterNet, image, goal, b0, isstart, actions, obs, beli
     num_actions, num_classes = transition.num_actions, transition.num_classes
     start = _numpy(isstart).reshape(batch, 1) != 0
     b = np.where(start, _numpy(b0, dtype).reshape(batch, cells), _numpy(belief, dtype).reshape(batch, cells))
-    bits = obs.reshape(batch * steps, -1).to(dtype)
-    w_obs, h_obs = _obs_weights(net.f_o, bits)  # (B*T, O)
+    kinds, obs_index = distinct_rows(obs.reshape(batch * steps, -1).to(dtype))  # (K, 4), (B*T,)
+    w_obs, h_obs = _obs_weights(net.f_o, kinds)  # (K, O)
     image, goal = image.to(dtype), goal.to(dtype)
     k = cfg.k_for(height, width) if k is None else int(k)
     x = torch.cat([net._image_channels(image), goal.unsqueeze(1)], dim=1)  # (B, ch+1, H, W)
     patches, inverse = distinct_patches(x)
-    reward, z_cm, patch_state = patch_models_forward(
-        patches, np.ascontiguousarray(inverse.numpy().T).reshape(-1), cells, *_patch_params(net))  # (A|O, P, B)
+    inverse_np = inverse.numpy()  # (B, P)
+    reward, z_rows, patch_state = patch_models_forward(
+        patches, np.ascontiguousarray(inverse_np.T).reshape(-1), cells, *_patch_params(net))  # (A, P, B), (O, U)
     classes = transition.classes(image).numpy().reshape(batch, cells)  # (B, P) int64
     planner_probs = torch.softmax(transition.planner_logits, dim=0)  # (9, A*C)
     filter_probs = torch.softmax(transition.filter_logits, dim=0)
@@ -135,12 +136,12 @@ def _forward(net: PlannerFilterNet, image, goal, b0, isstart, actions, obs, beli
     q_cm, vi_state = fused_forward(reward, planner_table, np.ascontiguousarray(classes.T), height, width, k,
                                    keep)  # (A, P, B)
     policy, last, filter_state = filter_policy_forward(
-        filter_table, classes, b, _numpy(actions, torch.long), z_cm, w_obs.numpy().reshape(batch, steps, -1), q_cm,
-        height, width, bool(cfg.exact_belief))  # (T, A, B), (B, P)
+        filter_table, classes, b, _numpy(actions, torch.long), z_rows, inverse_np, w_obs.numpy(),
+        obs_index.numpy().reshape(batch, steps), q_cm, height, width, bool(cfg.exact_belief))  # (T, A, B), (B, P)
     total, loss_state = policy_loss_forward(
         np.ascontiguousarray(policy.transpose(2, 0, 1)).reshape(-1, num_actions), _numpy(f_pi.weight),
         _numpy(f_pi.bias), _numpy(labels, torch.long).reshape(-1), _numpy(weights, dtype).reshape(-1))
-    saved = dict(bits=bits, w_obs=w_obs, h_obs=h_obs, patch_state=patch_state, planner_probs=planner_probs,
+    saved = dict(bits=kinds, w_obs=w_obs, h_obs=h_obs, patch_state=patch_state, planner_probs=planner_probs,
                  filter_probs=filter_probs, vi_state=vi_state, filter_state=filter_state, loss_state=loss_state)
     return total, last, saved
 
@@ -189,7 +190,6 @@ def loss_and_grad(net: PlannerFilterNet, image: torch.Tensor, goal: torch.Tensor
                         grads.views[transition.planner_logits])
         for param, grad in zip(_patch_params(net), patch_models_backward(saved["patch_state"], grad_reward, grad_z)):
             grads.views[param].copy_(grad)
-        grad_w = torch.from_numpy(np.ascontiguousarray(grad_w.transpose(2, 0, 1)).reshape(batch * steps, -1))
-        _obs_weights_backward(net.f_o, saved["bits"], saved["h_obs"], saved["w_obs"], grad_w, grads)
+        _obs_weights_backward(net.f_o, saved["bits"], saved["h_obs"], saved["w_obs"], torch.from_numpy(grad_w), grads)
     grads.publish()
     return loss, torch.from_numpy(last).view(batch, height, width)

@@ -16,6 +16,10 @@ Speed notes (exact in every case):
   9x150 + 150x17 multiply-adds per cell.
 * value iteration is ``value_iteration.value_iteration`` (gathered per-cell kernels, custom backward), the
   filter ``belief_filter.filter_beliefs``; on CPU both run as fused kernels (``cpu_kernels``).
+* the training forward on CPU runs f_O once per distinct observation of the block (``patches.distinct_rows``; at
+  most 16 of the 4 bits, against B*T = 400 steps) and never gathers f_Z to the cells: Z_t(s) = sum_o f_O(o_t)_o
+  f_Z(s)_o is read from the (K, U) product of the K observations' weights and the U patches' f_Z
+  (``belief_filter.filter_and_act``).
 
 Shapes (batch first): image, goal, belief (B, H, W); action (B,) long; obs bits (B, 4) [E, S, W, N];
 Q (B, A, H, W); Z (B, O, H, W), O = ``num_obs_channels``; logits (B, A).
@@ -34,7 +38,7 @@ from transnet.errors import TransnetError
 from transnet.models.backend import cpu_kernels, use_fused
 from transnet.models.belief_filter import filter_and_act, filter_beliefs
 from transnet.models.config import ModelConfig
-from transnet.models.patches import distinct_patches, gather_columns
+from transnet.models.patches import distinct_patches, distinct_rows, gather_columns
 from transnet.models.transition import build_transition
 from transnet.models.value_iteration import value_iteration_cell_major
 
@@ -187,7 +191,8 @@ class _PolicyLoss(torch.autograd.Function):
 def patch_models_forward(patches, inverse_cm, cells, r_w0, r_b0, r_w1, r_b1, z_w0, z_b0, z_w1, z_b1):
     """``_PatchModels``'s forward (also ``direct_step``), without autograd: patches (U, (ch+1)*9) tensor; inverse_cm
     (P*B,) int64 numpy, cell-major; the conv weights as the modules hold them (detached or under no_grad) ->
-    (reward (A, P, B), z (O, P, B) numpy, what ``patch_models_backward`` needs)."""
+    (reward (A, P, B) gathered to the cells, z (O, U) f_Z on the distinct patches (the observation weighting reads
+    it per patch, ``belief_filter.filter_policy_forward``), both numpy; what ``patch_models_backward`` needs)."""
     kernels = cpu_kernels()
     patches_t = patches.t().contiguous()  # ((ch+1)*9, U)
     z_cols_t = patches_t[:z_w0[0].numel()]  # f_Z sees the image channels only: (ch*9, U)
@@ -198,18 +203,16 @@ def patch_models_forward(patches, inverse_cm, cells, r_w0, r_b0, r_w1, r_b1, z_w
     sig = torch.sigmoid(torch.addmm(zb.unsqueeze(1), zw, z_cols_t))  # (O, U)
     total = sig.sum(dim=0, keepdim=True) + 1e-8  # (1, U)
     z_t = sig / total
-    r_np, z_np = r_t.numpy(), z_t.numpy()
+    r_np = r_t.numpy()
     reward = np.empty((r_np.shape[0], inverse_cm.shape[0]), r_np.dtype)
-    z = np.empty((z_np.shape[0], inverse_cm.shape[0]), z_np.dtype)
     kernels.gather_columns(r_np, inverse_cm, reward)
-    kernels.gather_columns(z_np, inverse_cm, z)
     batch = inverse_cm.shape[0] // cells
     state = (patches, patches_t, inverse_cm, hidden, sig, total, z_t, r_w0, r_w1, z_w0, z_b0, z_w1)
-    return reward.reshape(-1, cells, batch), z.reshape(-1, cells, batch), state
+    return reward.reshape(-1, cells, batch), z_t.numpy(), state
 
 
 def patch_models_backward(state, grad_reward: np.ndarray, grad_z: np.ndarray) -> tuple[torch.Tensor, ...]:
-    """The backward of ``patch_models_forward``: grad_reward (A, P, B), grad_z (O, P, B) numpy -> the gradients of
+    """The backward of ``patch_models_forward``: grad_reward (A, P, B), grad_z (O, U) numpy -> the gradients of
     (r_w0, r_b0, r_w1, r_b1, z_w0, z_b0, z_w1, z_b1), tensors in the parameters' shapes."""
     patches, patches_t, inverse_cm, hidden, sig, total, z_t, r_w0, r_w1, z_w0, z_b0, z_w1 = state
     kernels = cpu_kernels()
@@ -239,8 +242,8 @@ def patch_models_backward(state, grad_reward: np.ndarray, grad_z: np.ndarray) ->
     num_obs = grad_z.shape[0]
     grad_wz = sig.new_empty(num_obs, z_w0[0].numel())  # (O, ch*9)
     grad_bz = sig.new_empty(num_obs)
-    kernels.observation_model_backward(np.ascontiguousarray(grad_z.reshape(num_obs, -1)), index, patches.numpy(),
-                                       sig.numpy(), z_t.numpy(), total.numpy(), grad_wz.numpy(), grad_bz.numpy())
+    kernels.observation_model_backward(np.ascontiguousarray(grad_z.T), patches.numpy(), sig.numpy(), z_t.numpy(),
+                                       total.numpy(), grad_wz.numpy(), grad_bz.numpy())
     zw0, zw1 = z_w0.view(z_w0.shape[0], -1), z_w1.view(z_w1.shape[0], -1)
     grad_z_w1 = torch.addr(grad_wz @ zw0.t(), grad_bz, z_b0)  # (O, hidden)
     grad_z_w0 = zw1.t() @ grad_wz  # (hidden, ch*9)
@@ -250,19 +253,20 @@ def patch_models_backward(state, grad_reward: np.ndarray, grad_z: np.ndarray) ->
 
 
 class _PatchModels(torch.autograd.Function):
-    """f_R and f_Z on the distinct patches, gathered to every cell in value iteration's cell-major layout, with a
-    hand-written backward (CPU, ``network.forward``). The same maths as ``RewardModel``/``ObservationModel`` +
-    ``patches.gather_columns``, to rounding; one autograd node instead of ~15.
+    """f_R and f_Z on the distinct patches, R gathered to every cell in value iteration's cell-major layout and Z
+    left per patch (the observation weighting reads it per patch), with a hand-written backward (CPU,
+    ``network.forward``). The same maths as ``RewardModel``/``ObservationModel`` + ``patches.gather_columns``, to
+    rounding; one autograd node instead of ~15.
 
     The GEMMs are oriented for MKL, whose speed at these skinny shapes depends on the layout far more than on the
     flops (one thread, U = 1,016 patches, AMD EPYC Zen 2): f_R's output layer as (A, hidden) @ (hidden, U), 67 µs,
     where (U, hidden) @ (hidden, A) took 166-300 µs; f_Z and the weight gradients against the transposed patches
     (a contiguous (ch*9, U) copy) rather than a strided column slice of them (31 µs instead of 82 for f_Z's). The
-    outputs come out channel-first, as the gathers want them, with no transposing copy.
+    outputs come out channel-first, as the gather wants them, with no transposing copy.
 
-    The backward is two fused passes over the patches (``cpu_kernels.reward_model_backward5`` for A = 5, and
-    ``observation_model_backward``): each sums the cells' gradients onto the patches and files a patch's gradient
-    into the weight gradients while it is in L1, with no (U, hidden) gradient array, instead of four GEMMs, the
+    The backward is two fused passes over the patches (``cpu_kernels.reward_model_backward5`` for A = 5, which
+    first sums the cells' gradients onto the patches, and ``observation_model_backward``): each files a patch's
+    gradient into the weight gradients while it is in L1, with no (U, hidden) gradient array, instead of four GEMMs, the
     ReLU's backward and ~10 element-wise ops (session 11: the Function's forward + backward 4.5-4.6 -> 3.5-3.8 ms at
     batch 100, 10x10, U = 1,064, AMD EPYC Zen 1; docs/models.md). The forward stays GEMMs (a fused forward lost to
     MKL: its output layer is a reduction that numba does not vectorise)."""
@@ -270,7 +274,7 @@ class _PatchModels(torch.autograd.Function):
     @staticmethod
     def forward(ctx, patches, inverse_cm, cells, r_w0, r_b0, r_w1, r_b1, z_w0, z_b0, z_w1, z_b1):
         # patches (U, (ch+1)*9); inverse_cm (P*B,) long, cell-major; conv weights as the modules hold them
-        # -> reward (A, P, B), z (O, P, B)
+        # -> reward (A, P, B), z (O, U)
         reward, z, ctx.state = patch_models_forward(patches, inverse_cm.numpy(), cells, r_w0, r_b0, r_w1, r_b1,
                                                     z_w0, z_b0, z_w1, z_b1)
         return torch.from_numpy(reward), torch.from_numpy(z)
@@ -324,8 +328,9 @@ class PlannerFilterNet(nn.Module):
                            kernels_per_patch=self.cfg.kind == "transnet_learned")
 
     def _plan(self, image: torch.Tensor, goal: torch.Tensor, k: int | None, z_cell_major: bool):
-        """``plan``'s work in value iteration's cell-major layout: (Q_K (A, P, B), Z (O, P, B) if ``z_cell_major``
-        else (B, O, H, W), classes (B, H, W) long, filter table (C, A, 9))."""
+        """``plan``'s work in value iteration's cell-major layout: (Q_K (A, P, B), Z, classes (B, H, W) long, filter
+        table (C, A, 9)). Z is (f_Z on the distinct patches (O, U), the patch of each cell (B, P) long) if
+        ``z_cell_major`` (``forward`` on CPU), else f_Z at every cell (B, O, H, W)."""
         if image.dim() != 3 or goal.shape != image.shape:
             raise TransnetError(f"plan: expected image and goal of the same shape (B, H, W), got "
                                 f"{tuple(image.shape)} and {tuple(goal.shape)}")
@@ -339,11 +344,12 @@ class PlannerFilterNet(nn.Module):
         cells = height * width
         # value iteration works cell-major (A, P, B); gather R straight into that layout
         inverse_cm = inverse.t().reshape(-1)
-        if z_cell_major:  # ``forward`` on CPU, for ``filter_and_act``: f_R, f_Z and both gathers in one Function
+        if z_cell_major:  # ``forward`` on CPU, for ``filter_and_act``: f_R, its gather and f_Z in one Function
             f_r, f_z = self.f_r, self.f_z
-            reward, z = _PatchModels.apply(patches, inverse_cm.contiguous(), cells, f_r.conv0.weight, f_r.conv0.bias,
+            reward, z_rows = _PatchModels.apply(patches, inverse_cm.contiguous(), cells, f_r.conv0.weight, f_r.conv0.bias,
                                            f_r.conv1.weight, f_r.conv1.bias, f_z.conv0.weight, f_z.conv0.bias,
                                            f_z.conv1.weight, f_z.conv1.bias)
+            z = (z_rows, inverse)
         else:
             r_rows = self.f_r(patches)  # (U, A)
             z_rows = self.f_z(patches[:, :9 * self.cfg.image_channels])  # (U, O)
@@ -406,10 +412,15 @@ class PlannerFilterNet(nn.Module):
         b = torch.where(start, b0.to(dtype), belief.detach().to(dtype))
         # what does not depend on the belief is done for all T steps at once (fewer, larger ops; same values
         # as belief_step/policy step by step): the observation weights Z_o before the filter, the policy after it
-        w_obs = self.f_o(obs.reshape(batch * steps, -1).to(dtype)).view(batch, steps, -1)  # (B, T, O)
-        if use_fused(self.f_pi.weight, b, w_obs):  # CPU: filter, Z_o and the policy's sum in one fused Function
-            q_cm, z_cm, classes, filter_table = self._plan(image, goal, k, z_cell_major=True)
-            return filter_and_act(filter_table, classes, b, actions, z_cm, w_obs, q_cm, exact=self.cfg.exact_belief)
+        bits = obs.reshape(batch * steps, -1).to(dtype)
+        if use_fused(self.f_pi.weight, b, bits):  # CPU: filter, Z_o and the policy's sum in one fused Function
+            # f_O once per distinct observation (at most 16 of the 4 bits), f_Z once per distinct patch: Z_o is
+            # read per lane and cell from their (K, U) product (``filter_and_act``)
+            kinds, obs_index = distinct_rows(bits)  # (K, 4), (B*T,)
+            q_cm, (z_rows, inverse), classes, filter_table = self._plan(image, goal, k, z_cell_major=True)
+            return filter_and_act(filter_table, classes, b, actions, z_rows, inverse, self.f_o(kinds),
+                                  obs_index.view(batch, steps), q_cm, exact=self.cfg.exact_belief)
+        w_obs = self.f_o(bits).view(batch, steps, -1)  # (B, T, O)
         ctx = self.plan(image, goal, k)
         z_obs = torch.bmm(w_obs, ctx.z.view(batch, w_obs.shape[2], -1)).view(batch, steps, height, width)  # Z_o
         beliefs = filter_beliefs(ctx.filter_kernels, ctx.classes, b, actions, z_obs, exact=self.cfg.exact_belief)
