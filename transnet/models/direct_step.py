@@ -101,10 +101,19 @@ def _numpy(t: torch.Tensor, dtype: torch.dtype | None = None) -> np.ndarray:
     return np.ascontiguousarray(t.numpy())
 
 
+_PATCH_PARAMS: "weakref.WeakKeyDictionary[torch.nn.Module, tuple]" = weakref.WeakKeyDictionary()
+
+
 def _patch_params(net: PlannerFilterNet) -> tuple[torch.nn.Parameter, ...]:
-    f_r, f_z = net.f_r, net.f_z
-    return (f_r.conv0.weight, f_r.conv0.bias, f_r.conv1.weight, f_r.conv1.bias,
-            f_z.conv0.weight, f_z.conv0.bias, f_z.conv1.weight, f_z.conv1.bias)
+    """f_R's and f_Z's eight parameters, cached per network: eight attribute walks through ``nn.Module.__getattr__``
+    cost ~80 µs on this project's VM, twice a step. Like ``_FlatGrads``, relies on the parameters being updated in
+    place, never replaced by new ``Parameter`` objects."""
+    params = _PATCH_PARAMS.get(net)
+    if params is None:
+        f_r, f_z = net.f_r, net.f_z
+        params = _PATCH_PARAMS[net] = (f_r.conv0.weight, f_r.conv0.bias, f_r.conv1.weight, f_r.conv1.bias,
+                                       f_z.conv0.weight, f_z.conv0.bias, f_z.conv1.weight, f_z.conv1.bias)
+    return params
 
 
 def _forward(net: PlannerFilterNet, image, goal, b0, isstart, actions, obs, belief, labels, weights, k, keep):

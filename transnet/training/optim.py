@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from typing import Iterable
 
+import os
+
 import numpy as np
 import torch
 
@@ -75,14 +77,15 @@ class TF1RMSProp(torch.optim.Optimizer):
         group = self.param_groups[0]
         lr, rho, mu, eps = group["lr"], group["decay"], group["momentum"], group["epsilon"]
         ms, mom, views = self._flat_state(params)
-        g = _flat_grad(params, self._offsets)
-        kernels = cpu_kernels() if g.dtype == torch.float32 and use_fused(g, ms) else None
+        g = self._flat_grad(params)
+        kernels = self._kernels(g, ms)
         if kernels is not None:  # CPU: norms, clipping and the update in one kernel (~30 tensor ops fewer)
             f32 = np.float32
             norm = kernels.rmsprop_clipped(g.numpy(), self._offsets, ms.numpy(), mom.numpy(), f32(lr), f32(rho),
                                            f32(mu), f32(eps), f32(clip_norm))
-            torch._foreach_sub_(params, views)
-            return torch.tensor(norm)
+            for param, update in self._numpy_pairs(params, views):  # p -= mom, as ``_foreach_sub_`` (same bits)
+                np.subtract(param, update, out=param)
+            return torch.from_numpy(np.asarray(norm, dtype=np.float32))
         # per-tensor norms as clip_grad_global_norm_ computes them (same elements, same order), then the global one
         norm = global_norm(g.split(self._sizes))
         g.mul_(clip_norm / torch.clamp(norm, min=clip_norm))
@@ -114,6 +117,38 @@ class TF1RMSProp(torch.optim.Optimizer):
         self._flat = ([id(p) for p in params], ms, mom, mom_views)
         return ms, mom, mom_views
 
+    # Per-step checks that cost ~0.35 ms of a ~12 ms step on this project's VM when redone every step (each torch
+    # call or attribute walk ~2-10 µs there): cached, and redone only when what they depend on changes.
+
+    def _kernels(self, g: torch.Tensor, ms: torch.Tensor):
+        """``cpu_kernels()`` when the fused update can run on these buffers (float32 on CPU), else None."""
+        key = (g.dtype, g.device, ms.dtype, ms.device, os.environ.get("TRANSNET_KERNELS"))
+        cached = getattr(self, "_kernels_for", None)
+        if cached is None or cached[0] != key:
+            kernels = cpu_kernels() if g.dtype == torch.float32 and use_fused(g, ms) else None
+            self._kernels_for = cached = (key, kernels)
+        return cached[1]
+
+    def _flat_grad(self, params) -> torch.Tensor:
+        """``_flat_grad(params, self._offsets)``, its layout test skipped while the gradients are the same view
+        objects as when it last passed (``direct_step`` reuses its views from step to step)."""
+        grads = [p.grad for p in params]
+        cached = getattr(self, "_grad_views", None)
+        if cached is not None and len(cached) == len(grads) and all(a is b for a, b in zip(cached, grads)):
+            return grads[0]._base.clone()
+        self._grad_views = grads if _is_flat_view(params, self._offsets) else None
+        return _flat_grad(params, self._offsets)
+
+    def _numpy_pairs(self, params, views):
+        """[(param, its momentum view)] as numpy arrays sharing their memory, rebuilt when a parameter's or the
+        momentum's storage moved (``Module.to``, ``load_state_dict`` here)."""
+        key = [p.data_ptr() for p in params] + [v.data_ptr() for v in views]
+        cached = getattr(self, "_pairs", None)
+        if cached is None or cached[0] != key:
+            pairs = [(p.detach().numpy(), v.numpy()) for p, v in zip(params, views)]
+            self._pairs = cached = (key, pairs)
+        return cached[1]
+
     def load_state_dict(self, state_dict) -> None:
         super().load_state_dict(state_dict)
         self._flat = None  # the loaded state tensors are new: rebind the flat buffers on the next step
@@ -123,14 +158,19 @@ class TF1RMSProp(torch.optim.Optimizer):
             group["lr"] = lr
 
 
+def _is_flat_view(params, offsets) -> bool:
+    """True when the gradients of ``params`` are views of one flat contiguous buffer, laid out at ``offsets``."""
+    base = params[0].grad._base
+    return (base is not None and base.dim() == 1 and base.numel() == offsets[-1] and base.is_contiguous()
+            and all(p.grad._base is base and p.grad.is_contiguous()
+                    and p.grad.storage_offset() - base.storage_offset() == offsets[i] for i, p in enumerate(params)))
+
+
 def _flat_grad(params, offsets) -> torch.Tensor:
     """The gradients of ``params`` as one new flat tensor: a clone of the buffer they are views of when they are laid
     out in it at ``offsets`` (the parameters' bounds), else their concatenation. Same values either way."""
-    base = params[0].grad._base
-    if (base is not None and base.dim() == 1 and base.numel() == offsets[-1] and base.is_contiguous()
-            and all(p.grad._base is base and p.grad.is_contiguous()
-                    and p.grad.storage_offset() - base.storage_offset() == offsets[i] for i, p in enumerate(params))):
-        return base.clone()
+    if _is_flat_view(params, offsets):
+        return params[0].grad._base.clone()
     return torch.cat([p.grad.reshape(-1) for p in params])
 
 
