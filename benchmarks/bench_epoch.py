@@ -9,11 +9,11 @@ of ``generate --split train --envs 2000 --per-env 5 --seed 0`` (made once with t
 in ``--data-dir``), both networks, ``--threads`` torch threads. The baseline revision is checked out
 into a temporary ``git worktree`` (removed at the end). Each (domain, network) runs ``--rounds`` times
 per tree, the two trees alternating (baseline first in even rounds, the working tree first in odd
-ones), so that both meet the same phases of a shared machine; within a round the networks take turns too (in
-reverse order in odd rounds), so that the TransNet / QMDP-Net ratio compares runs as close in time. A run trains 1 + ``--epochs`` epochs
-from scratch (seed 0); the first, which also compiles or loads the numba kernels, is not counted. The
-figures are the medians of the counted epochs (``seconds`` of ``log.csv``, which times training +
-validation of an epoch and nothing else).
+ones), so that both meet the same phases of a shared machine; within a round the networks take turns
+too (in reverse order in odd rounds), so that the TransNet / QMDP-Net ratio compares runs as close in
+time. A run trains 1 + ``--epochs`` epochs from scratch (seed 0); the first, which also compiles or
+loads the numba kernels, is not counted. The figures are the medians of the counted epochs (``seconds``
+of ``log.csv``, which times training + validation of an epoch and nothing else).
 
 The machine's one-thread float32 GEMM rate is probed twice in the same run (a 512x512x512 ``torch.mm``,
 best of several), and each hot kernel of both trees is timed at the training size (batch 100, 10x10,

@@ -150,7 +150,7 @@ def _forward(net: PlannerFilterNet, image, goal, b0, isstart, actions, obs, beli
     total, loss_state = policy_loss_forward(
         np.ascontiguousarray(policy.transpose(2, 0, 1)).reshape(-1, num_actions), _numpy(f_pi.weight),
         _numpy(f_pi.bias), _numpy(labels, torch.long).reshape(-1), _numpy(weights, dtype).reshape(-1))
-    saved = dict(bits=kinds, w_obs=w_obs, h_obs=h_obs, patch_state=patch_state, planner_probs=planner_probs,
+    saved = dict(kinds=kinds, w_obs=w_obs, h_obs=h_obs, patch_state=patch_state, planner_probs=planner_probs,
                  filter_probs=filter_probs, vi_state=vi_state, filter_state=filter_state, loss_state=loss_state)
     return total, last, saved
 
@@ -199,6 +199,6 @@ def loss_and_grad(net: PlannerFilterNet, image: torch.Tensor, goal: torch.Tensor
                         grads.views[transition.planner_logits])
         for param, grad in zip(_patch_params(net), patch_models_backward(saved["patch_state"], grad_reward, grad_z)):
             grads.views[param].copy_(grad)
-        _obs_weights_backward(net.f_o, saved["bits"], saved["h_obs"], saved["w_obs"], torch.from_numpy(grad_w), grads)
+        _obs_weights_backward(net.f_o, saved["kinds"], saved["h_obs"], saved["w_obs"], torch.from_numpy(grad_w), grads)
     grads.publish()
     return loss, torch.from_numpy(last).view(batch, height, width)

@@ -266,8 +266,8 @@ class _PatchModels(torch.autograd.Function):
 
     The backward is two fused passes over the patches (``cpu_kernels.reward_model_backward5`` for A = 5, which
     first sums the cells' gradients onto the patches, and ``observation_model_backward``): each files a patch's
-    gradient into the weight gradients while it is in L1, with no (U, hidden) gradient array, instead of four GEMMs, the
-    ReLU's backward and ~10 element-wise ops (session 11: the Function's forward + backward 4.5-4.6 -> 3.5-3.8 ms at
+    gradient into the weight gradients while it is in L1, with no (U, hidden) gradient array, instead of four GEMMs,
+    the ReLU's backward and ~10 element-wise ops (session 11: the Function's forward + backward 4.5-4.6 -> 3.5-3.8 ms at
     batch 100, 10x10, U = 1,064, AMD EPYC Zen 1; docs/models.md). The forward stays GEMMs (a fused forward lost to
     MKL: its output layer is a reduction that numba does not vectorise)."""
 
@@ -346,9 +346,9 @@ class PlannerFilterNet(nn.Module):
         inverse_cm = inverse.t().reshape(-1)
         if z_cell_major:  # ``forward`` on CPU, for ``filter_and_act``: f_R, its gather and f_Z in one Function
             f_r, f_z = self.f_r, self.f_z
-            reward, z_rows = _PatchModels.apply(patches, inverse_cm.contiguous(), cells, f_r.conv0.weight, f_r.conv0.bias,
-                                           f_r.conv1.weight, f_r.conv1.bias, f_z.conv0.weight, f_z.conv0.bias,
-                                           f_z.conv1.weight, f_z.conv1.bias)
+            reward, z_rows = _PatchModels.apply(patches, inverse_cm.contiguous(), cells, f_r.conv0.weight,
+                                                f_r.conv0.bias, f_r.conv1.weight, f_r.conv1.bias, f_z.conv0.weight,
+                                                f_z.conv0.bias, f_z.conv1.weight, f_z.conv1.bias)
             z = (z_rows, inverse)
         else:
             r_rows = self.f_r(patches)  # (U, A)

@@ -58,19 +58,15 @@ def distinct_rows(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """x (N, F) -> (rows (K, F), inverse (N,) long) with rows[inverse] == x, the K distinct rows of x.
 
     For the observations of a training block (N = B*T rows of F = 4 bits: at most 16 distinct), so that f_O runs
-    once per distinct observation. Rows of 0/1 values (F <= 62) are told apart by their bits read as an integer
-    (column f = bit f) and come in ascending order of it, rebuilt from it (exact); anything else goes through
-    ``torch.unique(dim=0)`` (its order)."""
+    once per distinct observation. On CPU, rows of 0/1 values (F <= 16) take one pass of
+    ``cpu_kernels.distinct_bit_rows`` (~10x faster than ``torch.unique`` at N = 400) and come in ascending order of
+    their bits read as an integer (column f = bit f); anything else goes through ``torch.unique(dim=0)`` (its
+    order)."""
     num, feats = x.shape
-    if num and feats <= 16 and use_fused(x):  # one pass (``cpu_kernels.distinct_bit_rows``): ~10x faster at N = 400
+    if num and feats <= 16 and use_fused(x):
         ok, rows, inverse = cpu_kernels().distinct_bit_rows(x.detach().contiguous().numpy())
         if ok:
             return torch.from_numpy(rows), torch.from_numpy(inverse)
-    if num and feats <= 62 and bool(((x == 0) | (x == 1)).all()):
-        bits = torch.arange(feats, device=x.device)
-        keys = (x.long() << bits).sum(1)
-        uniq, inverse = torch.unique(keys, return_inverse=True)
-        return ((uniq.view(-1, 1) >> bits) & 1).to(x.dtype), inverse
     return torch.unique(x, dim=0, return_inverse=True)
 
 

@@ -11,9 +11,8 @@ and it adds epsilon outside the square root. The update here is TF1's ``ApplyRMS
 
 from __future__ import annotations
 
-from typing import Iterable
-
 import os
+from typing import Iterable
 
 import numpy as np
 import torch
@@ -68,7 +67,8 @@ class TF1RMSProp(torch.optim.Optimizer):
         ~8,000 weights, and per-op overhead was ~0.6 ms of a ~10 ms training step). The gradients are copied
         into one flat buffer and clipped there: ``p.grad`` is left unscaled (when the gradients already are views of
         one flat buffer in parameter order, as ``direct_step.loss_and_grad`` sets them, that buffer is cloned instead
-        of concatenating them). Returns the global norm before clipping. Falls back to the two calls when a parameter has no gradient or there are several groups."""
+        of concatenating them). Returns the global norm before clipping. Falls back to the two calls when a parameter
+        has no gradient or there are several groups."""
         params = [p for group in self.param_groups for p in group["params"]]
         if len(self.param_groups) != 1 or any(p.grad is None for p in params):
             norm = clip_grad_global_norm_(params, clip_norm)
@@ -130,14 +130,17 @@ class TF1RMSProp(torch.optim.Optimizer):
         return cached[1]
 
     def _flat_grad(self, params) -> torch.Tensor:
-        """``_flat_grad(params, self._offsets)``, its layout test skipped while the gradients are the same view
-        objects as when it last passed (``direct_step`` reuses its views from step to step)."""
+        """The gradients as one new flat tensor: a clone of the buffer they are views of when they are laid out in it
+        at ``self._offsets`` (the parameters' bounds), else their concatenation; the same values either way. The
+        layout test is skipped while the gradients are the same view objects as when it last passed
+        (``direct_step`` reuses its views from step to step)."""
         grads = [p.grad for p in params]
         cached = getattr(self, "_grad_views", None)
-        if cached is not None and len(cached) == len(grads) and all(a is b for a, b in zip(cached, grads)):
+        if not (cached is not None and len(cached) == len(grads) and all(a is b for a, b in zip(cached, grads))):
+            self._grad_views = cached = grads if _is_flat_view(params, self._offsets) else None
+        if cached is not None:
             return grads[0]._base.clone()
-        self._grad_views = grads if _is_flat_view(params, self._offsets) else None
-        return _flat_grad(params, self._offsets)
+        return torch.cat([g.reshape(-1) for g in grads])
 
     def _numpy_pairs(self, params, views):
         """[(param, its momentum view)] as numpy arrays sharing their memory, rebuilt when a parameter's or the
@@ -165,13 +168,6 @@ def _is_flat_view(params, offsets) -> bool:
             and all(p.grad._base is base and p.grad.is_contiguous()
                     and p.grad.storage_offset() - base.storage_offset() == offsets[i] for i, p in enumerate(params)))
 
-
-def _flat_grad(params, offsets) -> torch.Tensor:
-    """The gradients of ``params`` as one new flat tensor: a clone of the buffer they are views of when they are laid
-    out in it at ``offsets`` (the parameters' bounds), else their concatenation. Same values either way."""
-    if _is_flat_view(params, offsets):
-        return params[0].grad._base.clone()
-    return torch.cat([p.grad.reshape(-1) for p in params])
 
 
 def global_norm(tensors) -> torch.Tensor:
