@@ -23,10 +23,12 @@ from transnet.models.backend import cpu_kernels, use_fused
 from transnet.models.transition import neighbour_index, predict
 
 
-def _cell_major_inputs(table, classes, b0, actions, height, width, dtype):
+def _cell_major_inputs(table, classes, b0, actions, height, width, dtype, keep):
     """What both fused filters hand the kernels, from numpy arrays table (C, A, 9), classes (B, P) int64, b0 (B, P),
     actions (B, T) int64: (flat (9, C*A) table, A, classes (P+1, B) with a zero row P for out-of-grid taps,
-    nb (9, P), actions (T, B), beliefs (T+1, P+1, B) with b_0 in row 0 (the rest zero), pred (T, P, B), sums (T, B))."""
+    nb (9, P), actions (T, B), beliefs (T+1, P+1, B) with b_0 in row 0 (the rest zero), pred (T, P, B), sums (T, B),
+    wts: the weights the forward keeps for the backward, (T, P, 9, B) with several classes when ``keep``, else
+    empty)."""
     batch, cells = classes.shape
     steps = actions.shape[1]
     nb = neighbour_index(height, width, _CPU).numpy()
@@ -39,7 +41,9 @@ def _cell_major_inputs(table, classes, b0, actions, height, width, dtype):
     actions_cm = np.ascontiguousarray(actions.T)
     pred = np.empty((steps, cells, batch), dtype)
     sums = np.empty((steps, batch), dtype)
-    return flat, num_actions, classes_cm, nb, actions_cm, beliefs, pred, sums
+    kept = keep and num_classes > 1
+    wts = np.empty((steps, cells, 9, batch) if kept else (0, 0, 9, 0), flat.dtype)
+    return flat, num_actions, classes_cm, nb, actions_cm, beliefs, pred, sums, wts
 
 
 _CPU = torch.device("cpu")
@@ -51,23 +55,26 @@ class _FusedFilter(torch.autograd.Function):
         # table (C, A, 9); classes (B, P) long; b0 (B, P); actions (B, T) long; z_obs (B, T, P) -> (B, T, P)
         cells = classes.shape[1]
         z_cm = z_obs.detach().permute(1, 2, 0).contiguous().numpy()  # (T, P, B)
-        flat, num_actions, classes_cm, nb, actions_cm, beliefs, pred, sums = _cell_major_inputs(
-            table.detach().numpy(), classes.numpy(), b0.detach().numpy(), actions.numpy(), height, width, z_cm.dtype)
-        cpu_kernels().filter_forward(flat, num_actions, classes_cm, nb, actions_cm, z_cm, beliefs, exact, pred, sums)
-        if any(ctx.needs_input_grad):
-            ctx.state = (flat, num_actions, classes_cm, nb, actions_cm, z_cm, beliefs, exact, pred, sums)
+        keep = any(ctx.needs_input_grad)
+        flat, num_actions, classes_cm, nb, actions_cm, beliefs, pred, sums, wts = _cell_major_inputs(
+            table.detach().numpy(), classes.numpy(), b0.detach().numpy(), actions.numpy(), height, width, z_cm.dtype,
+            keep)
+        cpu_kernels().filter_forward(flat, num_actions, classes_cm, nb, actions_cm, z_cm, beliefs, exact, pred, sums,
+                                     wts)
+        if keep:
+            ctx.state = (flat, num_actions, classes_cm, nb, actions_cm, z_cm, beliefs, exact, pred, sums, wts)
         return torch.from_numpy(beliefs[1:, :cells]).permute(2, 0, 1).contiguous()
 
     @staticmethod
     def backward(ctx, grad_beliefs):
-        flat, num_actions, classes_cm, nb, actions_cm, z_cm, beliefs, exact, pred, sums = ctx.state
+        flat, num_actions, classes_cm, nb, actions_cm, z_cm, beliefs, exact, pred, sums, wts = ctx.state
         steps, cells, batch = pred.shape
         grad_flat = torch.zeros(flat.shape, dtype=grad_beliefs.dtype)
         grad_z = torch.empty(steps, cells, batch, dtype=grad_beliefs.dtype)
         grad_b0 = torch.empty(cells + 1, batch, dtype=grad_beliefs.dtype)
         cpu_kernels().filter_backward(grad_beliefs.permute(1, 2, 0).contiguous().numpy(), flat, num_actions,
-                                      classes_cm, nb, actions_cm, z_cm, beliefs, exact, pred, sums, grad_flat.numpy(),
-                                      grad_z.numpy(), grad_b0.numpy())
+                                      classes_cm, nb, actions_cm, z_cm, beliefs, exact, pred, sums, wts,
+                                      grad_flat.numpy(), grad_z.numpy(), grad_b0.numpy())
         # contiguous: a strided gradient sends the bmm backward that receives it down a slow per-batch path
         grad_table = grad_flat.view(9, -1, num_actions).permute(1, 2, 0)  # (C, A, 9)
         return (grad_table, None, grad_b0[:cells].t().contiguous(), None,
@@ -75,13 +82,13 @@ class _FusedFilter(torch.autograd.Function):
 
 
 def filter_policy_forward(table, classes, b0, actions, z_rows, inverse, w_kinds, obs_index, q_cm, height, width,
-                          exact):
+                          exact, keep=True):
     """A training block's observation weighting, filter and policy contraction with ``cpu_kernels`` on numpy arrays
     (``_FusedFilterPolicy`` and ``direct_step``): table (C, A, 9); classes (B, P) int64; b0 (B, P); actions (B, T)
     int64; z_rows (O, U) f_Z on the block's distinct patches and inverse (B, P) int64 the patch of each cell;
     w_kinds (K, O) f_O of the block's distinct observations and obs_index (B, T) int64 the observation of each step;
     q_cm (A, P, B) Q_K, all C-contiguous -> (policy (T, A, B) = sum_s Q_K(s, .) b_t(s), b_T (B, P), what
-    ``filter_policy_backward`` needs).
+    ``filter_policy_backward`` needs; ``keep=False`` when no backward follows, which then keeps less).
 
     Z_t(s) = sum_o f_O(o_t)_o f_Z(s)_o depends on the lane and step only through o_t (K <= 16 distinct 4-bit
     observations in a block) and on the cell only through its patch, so it is the (K, U) product w_kinds @ z_rows
@@ -91,19 +98,19 @@ def filter_policy_forward(table, classes, b0, actions, z_rows, inverse, w_kinds,
     batch, cells = classes.shape
     steps = actions.shape[1]
     dtype = z_rows.dtype
-    flat, num_actions, classes_cm, nb, actions_cm, beliefs, pred, sums = _cell_major_inputs(
-        table, classes, b0, actions, height, width, dtype)
+    flat, num_actions, classes_cm, nb, actions_cm, beliefs, pred, sums, wts = _cell_major_inputs(
+        table, classes, b0, actions, height, width, dtype, keep)
     kinds_t, rows_t = torch.from_numpy(w_kinds), torch.from_numpy(z_rows)
     obs_table = torch.mm(kinds_t, rows_t).numpy()  # (K, U)
     inverse_cm = np.ascontiguousarray(inverse.T)  # (P, B)
     obs_cm = np.ascontiguousarray(obs_index.T)  # (T, B)
     z_obs = np.empty((steps, cells, batch), dtype)
     kernels.gather_observations(obs_table, obs_cm, inverse_cm, z_obs)
-    kernels.filter_forward(flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums)
+    kernels.filter_forward(flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums, wts)
     policy = np.empty((steps, q_cm.shape[0], batch), dtype)
     kernels.policy_forward(q_cm, beliefs, policy)
     last = np.ascontiguousarray(beliefs[steps, :cells].T)
-    state = (flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums, kinds_t, rows_t,
+    state = (flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums, wts, kinds_t, rows_t,
              obs_cm, inverse_cm, q_cm)
     return policy, last, state
 
@@ -112,7 +119,7 @@ def filter_policy_backward(state, grad_policy):
     """The backward of ``filter_policy_forward``: grad_policy (T, A, B) C-contiguous -> (grad_flat (9, C*A) of the
     table in the kernels' layout, column c*A + a; grad_b0 (P+1, B), row P scratch; grad_z (O, U) of z_rows; grad_w
     (K, O) of w_kinds; grad_q (A, P, B)), numpy."""
-    (flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums, kinds_t, rows_t, obs_cm,
+    (flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums, wts, kinds_t, rows_t, obs_cm,
      inverse_cm, q_np) = state
     kernels = cpu_kernels()
     steps, cells, batch = pred.shape
@@ -124,7 +131,7 @@ def filter_policy_backward(state, grad_policy):
     grad_zobs = np.empty((steps, cells, batch), dtype)
     grad_b0 = np.empty((cells + 1, batch), dtype)
     kernels.filter_backward(grad_beliefs, flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact,
-                            pred, sums, grad_flat, grad_zobs, grad_b0)
+                            pred, sums, wts, grad_flat, grad_zobs, grad_b0)
     grad_table = torch.empty(kinds_t.shape[0], rows_t.shape[1], dtype=rows_t.dtype)  # (K, U)
     kernels.scatter_observations(grad_zobs, obs_cm, inverse_cm, grad_table.numpy())
     grad_w = torch.mm(grad_table, rows_t.t()).numpy()  # (K, O)
@@ -143,13 +150,14 @@ class _FusedFilterPolicy(torch.autograd.Function):
         # table (C, A, 9); classes (B, P) long; b0 (B, P); actions (B, T) long; z_rows (O, U) f_Z per patch;
         # inverse (B, P) long; w_kinds (K, O) f_O per distinct observation; obs_index (B, T) long; q_cm (A, P, B)
         # Q_K -> (policy (B, T, A) = sum_s Q_K(s, .) b_t(s), b_T (B, P) not differentiable)
+        keep = any(ctx.needs_input_grad)
         policy, last, state = filter_policy_forward(
             table.detach().numpy(), classes.numpy(), b0.detach().numpy(), actions.numpy(), z_rows.detach().numpy(),
             inverse.numpy(), w_kinds.detach().numpy(), obs_index.numpy(), q_cm.detach().numpy(), height, width,
-            exact)
+            exact, keep)
         last = torch.from_numpy(last)
         ctx.mark_non_differentiable(last)
-        if any(ctx.needs_input_grad):
+        if keep:
             ctx.state = state
         return torch.from_numpy(policy).permute(2, 0, 1), last
 

@@ -702,28 +702,36 @@ def _filter_backward_shared(grad_beliefs, flat, nb, actions, z_obs, beliefs, pre
 
 
 @kernel
-def filter_forward(flat, num_actions, classes, nb, actions, z_obs, beliefs, exact, pred, sums):  # pragma: no cover
+def filter_forward(flat, num_actions, classes, nb, actions, z_obs, beliefs, exact, pred, sums, wts):  # pragma: no cover
     """T belief updates: b_t = normalise(f_T^F(b_{t-1})[a_t] * Z_t) with normalise(w) = w / (sum(w) + 1e-8).
 
     flat (9, C*A): the kernel table, tap first, column c*A + a; classes (P+1, B) int64 (row P: 0); actions
     (T, B) int64; z_obs (T, P, B) = Z_t; beliefs (T+1, P+1, B) with b_0 in row 0 and row P zero -> b_1..b_T
-    written into rows 1..T. Also written, for the backward: pred (T, P, B) = f_T^F(b_{t-1})[a_t], sums (T, B).
+    written into rows 1..T. Also written, for the backward: pred (T, P, B) = f_T^F(b_{t-1})[a_t], sums (T, B), and
+    with several classes, when wts is (T, P, 9, B), every weight the steps used (pass a (0, 0, 9, 0) array when no
+    backward follows; unused with one class).
 
     A cell's tap-n weight is table[c, a_t, n] with c the class of the cell itself (paper-literal) or, with
-    ``exact``, of the source cell nb(n, p). Each lane looks it up in the small table (a gather by column):
-    each weight is used once, so materialising them (9 per cell and step) would only add memory traffic,
-    which dominates on large maps.
+    ``exact``, of the source cell nb(n, p). Each lane looks it up in the small table (a gather by column), and the
+    forward keeps what it gathered (1.4 MB at B = 100, 10x10, T = 4): the backward's tap loop then reads it as lane
+    vectors instead of gathering the same 9 weights per (step, cell, lane) again (~0.4 ms a training step). Not
+    materialised for the forward itself: each weight is used once there, so a separate pass would only add memory
+    traffic, which dominates on large maps (the evaluation's filter, T = 1, keeps nothing).
     """
     if flat.shape[1] == num_actions:  # one class (QMDP-Net): a lane's tap weights are the same at every cell
         _filter_forward_shared(flat, nb, actions, z_obs, beliefs, pred, sums)
         return
     steps = actions.shape[0]
     cells, batch = z_obs.shape[1], z_obs.shape[2]
+    keep = wts.shape[0] == steps
     total = np.empty(batch, np.float64)
     col = np.empty((cells + 1, batch), np.int32)
     for t in range(steps):
         _columns(classes, actions[t], num_actions, col)
-        _filter_step(flat, col, nb, exact, beliefs[t], z_obs[t], pred[t], beliefs[t + 1], total)
+        if keep:
+            _filter_step_keep(flat, col, nb, exact, beliefs[t], z_obs[t], pred[t], beliefs[t + 1], total, wts[t])
+        else:
+            _filter_step(flat, col, nb, exact, beliefs[t], z_obs[t], pred[t], beliefs[t + 1], total)
         _normalise_step(beliefs[t + 1], cells, total, sums[t])
 
 
@@ -760,9 +768,46 @@ def _filter_step(flat, col, nb, exact, prev, z_t, pred_t, cur, total):  # pragma
 
 
 @kernel
-def _filter_taps_backward(du, flat, col, nb, exact, carried):  # pragma: no cover - compiled
-    """carried (P+1, B) = dL/db_{t-1} of one step of ``filter_backward`` (written); its own kernel so that the
-    arrays are ``noalias`` arguments (no run-time overlap tests per tap loop)."""
+def _filter_step_keep(flat, col, nb, exact, prev, z_t, pred_t, cur, total, w_t):  # pragma: no cover - compiled
+    """``_filter_step``, and every gathered weight into w_t (P, 9, B) for the backward (the same sums: the same bits)."""
+    cells, batch = z_t.shape
+    zero = np.zeros(1, z_t.dtype)[0]
+    for b in range(batch):
+        total[b] = 0
+    for p in range(cells):
+        n0, n1, n2, n3, n4, n5, n6, n7, n8 = (nb[0, p], nb[1, p], nb[2, p], nb[3, p], nb[4, p], nb[5, p],
+                                              nb[6, p], nb[7, p], nb[8, p])
+        if exact:
+            c0, c1, c2, c3, c4, c5, c6, c7, c8 = n0, n1, n2, n3, n4, n5, n6, n7, n8
+        else:
+            c0 = c1 = c2 = c3 = c4 = c5 = c6 = c7 = c8 = p
+        for b in range(batch):
+            k0, k1, k2 = flat[0, col[c0, b]], flat[1, col[c1, b]], flat[2, col[c2, b]]
+            k3, k4, k5 = flat[3, col[c3, b]], flat[4, col[c4, b]], flat[5, col[c5, b]]
+            k6, k7, k8 = flat[6, col[c6, b]], flat[7, col[c7, b]], flat[8, col[c8, b]]
+            w_t[p, 0, b], w_t[p, 1, b], w_t[p, 2, b], w_t[p, 3, b], w_t[p, 4, b] = k0, k1, k2, k3, k4
+            w_t[p, 5, b], w_t[p, 6, b], w_t[p, 7, b], w_t[p, 8, b] = k5, k6, k7, k8
+            acc = zero
+            acc += k0 * prev[n0, b]
+            acc += k1 * prev[n1, b]
+            acc += k2 * prev[n2, b]
+            acc += k3 * prev[n3, b]
+            acc += k4 * prev[n4, b]
+            acc += k5 * prev[n5, b]
+            acc += k6 * prev[n6, b]
+            acc += k7 * prev[n7, b]
+            acc += k8 * prev[n8, b]
+            pred_t[p, b] = acc
+            w = acc * z_t[p, b]
+            cur[p, b] = w
+            total[b] += w
+
+
+@kernel
+def _filter_taps_backward(du, w_t, nb, carried):  # pragma: no cover - compiled
+    """carried (P+1, B) = dL/db_{t-1} of one step of ``filter_backward`` (written), from the weights the forward kept
+    (w_t (P, 9, B)); its own kernel so that the arrays are ``noalias`` arguments (no run-time overlap tests per tap
+    loop)."""
     cells, batch = du.shape
     for r in range(carried.shape[0]):
         for b in range(batch):
@@ -770,16 +815,16 @@ def _filter_taps_backward(du, flat, col, nb, exact, carried):  # pragma: no cove
     for p in range(cells):
         for n in range(9):
             r = nb[n, p]
-            c = r if exact else p
             for b in range(batch):
-                carried[r, b] += flat[n, col[c, b]] * du[p, b]
+                carried[r, b] += w_t[p, n, b] * du[p, b]
 
 
 @kernel
-def filter_backward(grad_beliefs, flat, num_actions, classes, nb, actions, z_obs, beliefs, exact, pred, sums,
+def filter_backward(grad_beliefs, flat, num_actions, classes, nb, actions, z_obs, beliefs, exact, pred, sums, wts,
                     grad_flat, grad_z, grad_b0):  # pragma: no cover
     """Backward of ``filter_forward``: grad_beliefs (T, P, B) = dL/db_1..b_T -> grad_flat (9, C*A) (added to,
-    pass zeros), grad_z (T, P, B) and grad_b0 (P+1, B) (written; row P is scratch)."""
+    pass zeros), grad_z (T, P, B) and grad_b0 (P+1, B) (written; row P is scratch). ``wts``: what the forward kept
+    ((T, P, 9, B) with several classes; unused with one)."""
     if flat.shape[1] == num_actions:  # one class (QMDP-Net), see ``_filter_backward_shared``
         _filter_backward_shared(grad_beliefs, flat, nb, actions, z_obs, beliefs, pred, sums, grad_flat, grad_z, grad_b0)
         return
@@ -796,8 +841,8 @@ def filter_backward(grad_beliefs, flat, num_actions, classes, nb, actions, z_obs
         cur, prev = beliefs[t + 1], beliefs[t]
         _columns(classes, actions[t], num_actions, col)
         _normalise_step_backward(grad_beliefs[t], carried, cur, pred[t], z_obs[t], sums[t], g, dot, grad_z[t], du)
-        # pred(p) = sum_n flat[n, col] * b_{t-1}(nb(n, p))
-        _filter_taps_backward(du, flat, col, nb, exact, carried)
+        # pred(p) = sum_n flat[n, col] * b_{t-1}(nb(n, p)), the weights as the forward gathered them
+        _filter_taps_backward(du, wts[t], nb, carried)
         for p in range(cells):  # table gradient: 9 different entries per lane in turn, so the adds pipeline
             for b in range(batch):
                 d = du[p, b]

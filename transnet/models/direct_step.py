@@ -146,7 +146,7 @@ def _forward(net: PlannerFilterNet, image, goal, b0, isstart, actions, obs, beli
                                    keep)  # (A, P, B)
     policy, last, filter_state = filter_policy_forward(
         filter_table, classes, b, _numpy(actions, torch.long), z_rows, inverse_np, w_obs.numpy(),
-        obs_index.numpy().reshape(batch, steps), q_cm, height, width, bool(cfg.exact_belief))  # (T, A, B), (B, P)
+        obs_index.numpy().reshape(batch, steps), q_cm, height, width, bool(cfg.exact_belief), keep)  # (T, A, B), (B, P)
     total, loss_state = policy_loss_forward(
         np.ascontiguousarray(policy.transpose(2, 0, 1)).reshape(-1, num_actions), _numpy(f_pi.weight),
         _numpy(f_pi.bias), _numpy(labels, torch.long).reshape(-1), _numpy(weights, dtype).reshape(-1))
