@@ -112,8 +112,11 @@ def cell_kernels_blocked(table, classes):  # pragma: no cover - compiled
     for p in range(cells):
         cls = classes[p]
         for j in range(blocks):
-            c0, c1, c2, c3 = cls[8 * j], cls[8 * j + 1], cls[8 * j + 2], cls[8 * j + 3]
-            c4, c5, c6, c7 = cls[8 * j + 4], cls[8 * j + 5], cls[8 * j + 6], cls[8 * j + 7]
+            # unsigned: the lookups below carry no negative-index wraparound code
+            c0, c1, c2, c3 = (np.uint64(cls[8 * j]), np.uint64(cls[8 * j + 1]), np.uint64(cls[8 * j + 2]),
+                              np.uint64(cls[8 * j + 3]))
+            c4, c5, c6, c7 = (np.uint64(cls[8 * j + 4]), np.uint64(cls[8 * j + 5]), np.uint64(cls[8 * j + 6]),
+                              np.uint64(cls[8 * j + 7]))
             out = kern[p, j]
             for t in range(taps):
                 row = by_tap[t]
@@ -461,6 +464,34 @@ def _fold_taps(taps, nbm, dv):  # pragma: no cover - compiled
 
 
 @kernel
+def _lane_table_gradient(grad_q, last_v, nbt, classes, grad_table):  # pragma: no cover - compiled
+    """Step K of ``vi_backward`` with per-lane classes: grad_table[c(p, b), a, n] += V_{K-1}(nb(n, p), b) dQ_K(a, p, b),
+    cells, lanes, actions and taps in turn. The cell's neighbour rows and the lane's class are hoisted as unsigned
+    indices: a class loaded from memory as a signed index costs negative-index wraparound code at each of its 45
+    adds, and a neighbour row read from ``nbt`` at each use (~2x faster, the same bits)."""
+    num_actions, cells, batch = grad_q.shape
+    for p in range(cells):
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = (np.uint64(nbt[p, 0]), np.uint64(nbt[p, 1]), np.uint64(nbt[p, 2]),
+                                              np.uint64(nbt[p, 3]), np.uint64(nbt[p, 4]), np.uint64(nbt[p, 5]),
+                                              np.uint64(nbt[p, 6]), np.uint64(nbt[p, 7]), np.uint64(nbt[p, 8]))
+        for b in range(batch):
+            c = np.uint64(classes[p, b])
+            x0, x1, x2, x3, x4 = last_v[r0, b], last_v[r1, b], last_v[r2, b], last_v[r3, b], last_v[r4, b]
+            x5, x6, x7, x8 = last_v[r5, b], last_v[r6, b], last_v[r7, b], last_v[r8, b]
+            for a in range(num_actions):
+                g = grad_q[a, p, b]
+                grad_table[c, a, 0] += x0 * g
+                grad_table[c, a, 1] += x1 * g
+                grad_table[c, a, 2] += x2 * g
+                grad_table[c, a, 3] += x3 * g
+                grad_table[c, a, 4] += x4 * g
+                grad_table[c, a, 5] += x5 * g
+                grad_table[c, a, 6] += x6 * g
+                grad_table[c, a, 7] += x7 * g
+                grad_table[c, a, 8] += x8 * g
+
+
+@kernel
 def vi_backward(grad_q, table, kern, classes, nb, nbm, values, best, grad_reward, grad_table):  # pragma: no cover
     """grad_q (A, P, B) = dL/dQ_K -> grad_reward (A, P, B) (written) and grad_table (C, A, 9) (added to,
     pass zeros). ``nb`` and ``nbm`` (9, P): ``transition.neighbour_index``, plain and mirrored. ``values`` (K, P+1, B) and ``best`` (K-1, P, B) as ``vi_forward`` wrote them (all rows
@@ -526,14 +557,8 @@ def vi_backward(grad_q, table, kern, classes, nb, nbm, values, best, grad_reward
                     v_row, l_row = last_v[nb[n, p]], lane[a, n]
                     for b in range(batch):
                         l_row[b] += v_row[b] * g_row[b]
-        else:  # per-lane classes: each lane adds to 45 different entries in turn, so the adds pipeline
-            cls = classes[p]
-            for b in range(batch):
-                c = cls[b]
-                for a in range(num_actions):
-                    g = grad_q[a, p, b]
-                    for n in range(9):
-                        grad_table[c, a, n] += last_v[nb[n, p], b] * g
+    if not shared:  # per-lane classes: each lane adds to 45 different entries in turn, so the adds pipeline
+        _lane_table_gradient(grad_q, last_v, nbt, classes, grad_table)
     if shared:
         for a in range(num_actions):
             for n in range(9):
@@ -544,7 +569,7 @@ def vi_backward(grad_q, table, kern, classes, nb, nbm, values, best, grad_reward
 
     for p in range(cells):
         for b in range(batch):
-            c, a = classes[p, b], best[k - 2, p, b]
+            c, a = np.uint64(classes[p, b]), np.uint64(best[k - 2, p, b])  # unsigned: no wraparound code per load
             for n in range(9):
                 kbest[p, n, b] = table[c, a, n]
     for it in range(k - 1, 0, -1):  # V_0 = 0: at it = 1 no kernel gradient and nothing further back
@@ -554,7 +579,7 @@ def vi_backward(grad_q, table, kern, classes, nb, nbm, values, best, grad_reward
 
     for p in range(cells):  # the runs still open used best_1 (acc_t: best_2, which an event at 1 filed)
         for b in range(batch):
-            c, a = classes[p, b], best[0, p, b]
+            c, a = np.uint64(classes[p, b]), np.uint64(best[0, p, b])
             grad_reward[a, p, b] += acc_r[p, b]
             for n in range(9):
                 grad_table[c, a, n] += acc_t[p, n, b]
@@ -565,7 +590,9 @@ def vi_backward(grad_q, table, kern, classes, nb, nbm, values, best, grad_reward
 
 @kernel
 def _columns(classes, act, num_actions, out):  # pragma: no cover - compiled
-    """out (P+1, B) int32 = classes * A + act: each lane's column of the flat (9, C*A) kernel table."""
+    """out (P+1, B) uint32 = classes * A + act: each lane's column of the flat (9, C*A) kernel table. Unsigned, so
+    that the lookups it indexes carry no negative-index wraparound code (~4 instructions per lookup: the filter's
+    gathers are a handful of instructions each)."""
     rows, batch = classes.shape
     for p in range(rows):
         cls, o = classes[p], out[p]
@@ -607,7 +634,7 @@ def _step_weights(flat, act, out):  # pragma: no cover - compiled
     for n in range(9):
         tab, o = flat[n], out[n]
         for b in range(act.shape[0]):
-            o[b] = tab[act[b]]
+            o[b] = tab[np.uint64(act[b])]  # unsigned: no negative-index wraparound code per lookup
 
 
 @kernel
@@ -697,7 +724,7 @@ def _filter_backward_shared(grad_beliefs, flat, nb, actions, z_obs, beliefs, pre
         _normalise_step_backward(grad_beliefs[t], carried, cur, pred[t], z_obs[t], sums[t], g, dot, grad_z[t], du)
         _filter_taps_shared_backward(du, wts, prev, nbt, carried, lane)
         for b in range(batch):
-            a = act[b]
+            a = np.uint64(act[b])
             for n in range(9):
                 grad_flat[n, a] += lane[n, b]
     for p in range(cells + 1):
@@ -729,7 +756,7 @@ def filter_forward(flat, num_actions, classes, nb, actions, z_obs, beliefs, exac
     cells, batch = z_obs.shape[1], z_obs.shape[2]
     keep = wts.shape[0] == steps
     total = np.empty(batch, np.float64)
-    col = np.empty((cells + 1, batch), np.int32)
+    col = np.empty((cells + 1, batch), np.uint32)
     for t in range(steps):
         _columns(classes, actions[t], num_actions, col)
         if keep:
@@ -824,6 +851,46 @@ def _filter_taps_backward(du, w_t, nb, carried):  # pragma: no cover - compiled
 
 
 @kernel
+def _filter_table_gradient(du, prev, col, nb, exact, grad_flat, grad_t):  # pragma: no cover - compiled
+    """The table gradient of one step of ``filter_backward``: 9 different entries per lane in turn, so the adds
+    pipeline. Paper-literal, one column per lane, its 9 taps adjacent in the transposed buffer grad_t (C*A, 9) (~20 %
+    faster than grad_flat's columns); with ``exact`` each tap's column is its source cell's, into grad_flat (9, C*A).
+    Its own kernel with the cell's neighbour rows hoisted and the columns unsigned: as local arrays of
+    ``filter_backward`` the buffers were not ``noalias``, and signed indices loaded from memory carry wraparound code
+    at every add (~2x faster; the same adds in the same order, so the same bits)."""
+    cells, batch = du.shape
+    for p in range(cells):
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = (np.uint64(nb[0, p]), np.uint64(nb[1, p]), np.uint64(nb[2, p]),
+                                              np.uint64(nb[3, p]), np.uint64(nb[4, p]), np.uint64(nb[5, p]),
+                                              np.uint64(nb[6, p]), np.uint64(nb[7, p]), np.uint64(nb[8, p]))
+        if exact:
+            for b in range(batch):
+                d = du[p, b]
+                grad_flat[0, np.uint64(col[r0, b])] += prev[r0, b] * d
+                grad_flat[1, np.uint64(col[r1, b])] += prev[r1, b] * d
+                grad_flat[2, np.uint64(col[r2, b])] += prev[r2, b] * d
+                grad_flat[3, np.uint64(col[r3, b])] += prev[r3, b] * d
+                grad_flat[4, np.uint64(col[r4, b])] += prev[r4, b] * d
+                grad_flat[5, np.uint64(col[r5, b])] += prev[r5, b] * d
+                grad_flat[6, np.uint64(col[r6, b])] += prev[r6, b] * d
+                grad_flat[7, np.uint64(col[r7, b])] += prev[r7, b] * d
+                grad_flat[8, np.uint64(col[r8, b])] += prev[r8, b] * d
+        else:
+            for b in range(batch):
+                d = du[p, b]
+                c = np.uint64(col[p, b])
+                grad_t[c, 0] += prev[r0, b] * d
+                grad_t[c, 1] += prev[r1, b] * d
+                grad_t[c, 2] += prev[r2, b] * d
+                grad_t[c, 3] += prev[r3, b] * d
+                grad_t[c, 4] += prev[r4, b] * d
+                grad_t[c, 5] += prev[r5, b] * d
+                grad_t[c, 6] += prev[r6, b] * d
+                grad_t[c, 7] += prev[r7, b] * d
+                grad_t[c, 8] += prev[r8, b] * d
+
+
+@kernel
 def filter_backward(grad_beliefs, flat, num_actions, classes, nb, actions, z_obs, beliefs, exact, pred, sums, wts,
                     grad_flat, grad_z, grad_b0):  # pragma: no cover
     """Backward of ``filter_forward``: grad_beliefs (T, P, B) = dL/db_1..b_T -> grad_flat (9, C*A) (added to,
@@ -839,7 +906,7 @@ def filter_backward(grad_beliefs, flat, num_actions, classes, nb, actions, z_obs
     g = np.empty((cells, batch), dtype)
     du = np.empty((cells, batch), dtype)
     dot = np.empty(batch, np.float64)
-    col = np.empty((cells + 1, batch), np.int32)
+    col = np.empty((cells + 1, batch), np.uint32)
     grad_t = np.zeros((0 if exact else grad_flat.shape[1], 9), grad_flat.dtype)  # paper-literal: (C*A, 9)
     for t in range(steps - 1, -1, -1):
         cur, prev = beliefs[t + 1], beliefs[t]
@@ -847,17 +914,7 @@ def filter_backward(grad_beliefs, flat, num_actions, classes, nb, actions, z_obs
         _normalise_step_backward(grad_beliefs[t], carried, cur, pred[t], z_obs[t], sums[t], g, dot, grad_z[t], du)
         # pred(p) = sum_n flat[n, col] * b_{t-1}(nb(n, p)), the weights as the forward gathered them
         _filter_taps_backward(du, wts[t], nb, carried)
-        for p in range(cells):  # table gradient: 9 different entries per lane in turn, so the adds pipeline
-            for b in range(batch):
-                d = du[p, b]
-                if exact:
-                    for n in range(9):
-                        row = nb[n, p]
-                        grad_flat[n, col[row, b]] += prev[row, b] * d
-                else:  # one column per lane: its 9 taps are adjacent in the transposed buffer (~20 % faster)
-                    g_col = grad_t[col[p, b]]
-                    for n in range(9):
-                        g_col[n] += prev[nb[n, p], b] * d
+        _filter_table_gradient(du, prev, col, nb, exact, grad_flat, grad_t)
     for j in range(grad_t.shape[0]):
         for n in range(9):
             grad_flat[n, j] += grad_t[j, n]
@@ -1046,7 +1103,7 @@ def _patch_sums(grad, index, units):  # pragma: no cover - compiled
     rows = grad.shape[0]
     acc = np.zeros((units, rows), grad.dtype)
     for x in range(index.shape[0]):
-        u = index[x]
+        u = np.uint64(index[x])  # unsigned: no negative-index wraparound code
         for r in range(rows):
             acc[u, r] += grad[r, x]
     return acc
@@ -1143,8 +1200,8 @@ def gather_observations(table, obs_index, inverse, out):  # pragma: no cover - c
         kind = obs_index[t]
         for p in range(cells):
             inv, dst = inverse[p], out[t, p]
-            for b in range(batch):
-                dst[b] = table[kind[b], inv[b]]
+            for b in range(batch):  # unsigned indices: no negative-index wraparound code per lookup
+                dst[b] = table[np.uint64(kind[b]), np.uint64(inv[b])]
 
 
 @kernel
@@ -1159,8 +1216,8 @@ def scatter_observations(grad, obs_index, inverse, out):  # pragma: no cover - c
         kind = obs_index[t]
         for p in range(cells):
             inv, g = inverse[p], grad[t, p]
-            for b in range(batch):
-                out[kind[b], inv[b]] += g[b]
+            for b in range(batch):  # unsigned indices, as in ``gather_observations``
+                out[np.uint64(kind[b]), np.uint64(inv[b])] += g[b]
 
 
 @kernel
