@@ -16,6 +16,7 @@ import warnings
 import torch
 
 CHOICES = ("auto", "fused", "tensor")
+CPU = torch.device("cpu")  # the fused kernels' device: their numpy inputs (e.g. neighbour indices) are made here
 _KERNELS = None  # the imported ``cpu_kernels`` module, False once its import has failed
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from transnet.models.backend import cpu_kernels, use_fused
+from transnet.models.backend import CPU, cpu_kernels, use_fused
 from transnet.models.transition import neighbour_index, predict
 
 
@@ -31,7 +31,7 @@ def _cell_major_inputs(table, classes, b0, actions, height, width, dtype, keep):
     empty)."""
     batch, cells = classes.shape
     steps = actions.shape[1]
-    nb = neighbour_index(height, width, _CPU).numpy()
+    nb = neighbour_index(height, width, CPU).numpy()
     num_classes, num_actions, _ = table.shape
     flat = np.ascontiguousarray(table.transpose(2, 0, 1).reshape(9, num_classes * num_actions))
     classes_cm = np.zeros((cells + 1, batch), np.int64)
@@ -44,9 +44,6 @@ def _cell_major_inputs(table, classes, b0, actions, height, width, dtype, keep):
     kept = keep and num_classes > 1
     wts = np.empty((steps, cells, 9, batch) if kept else (0, 0, 9, 0), flat.dtype)
     return flat, num_actions, classes_cm, nb, actions_cm, beliefs, pred, sums, wts
-
-
-_CPU = torch.device("cpu")
 
 
 class _FusedFilter(torch.autograd.Function):

@@ -36,7 +36,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from transnet.models.backend import cpu_kernels, use_fused
+from transnet.models.backend import CPU, cpu_kernels, use_fused
 from transnet.models.transition import neighbour_index
 
 
@@ -156,10 +156,7 @@ def fused_backward(state, grad_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _neighbours(height: int, width: int, mirrored: bool) -> np.ndarray:
-    return neighbour_index(height, width, _CPU, mirrored=mirrored).numpy()
-
-
-_CPU = torch.device("cpu")
+    return neighbour_index(height, width, CPU, mirrored=mirrored).numpy()
 
 
 def _fused_forward(ctx, reward, table, classes, height, width, k, keep):
