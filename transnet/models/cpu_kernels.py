@@ -29,7 +29,10 @@ Hot loops index their arrays in full with each cell's rows hoisted, inside one k
 cell in view set-up and reference counting, and lane loops over local arrays (not ``noalias``) carried
 run-time overlap tests, each about as much as the arithmetic of 100 lanes. The filter uses each weight
 once, so it gathers them from the table instead (materialising them only adds memory traffic, ~90 MB a
-step on the Hospital map).
+step on the Hospital map); in training its forward keeps what it gathered, for the backward's tap loop.
+Indices loaded from memory (classes, columns, actions, patch and observation indices) are used as unsigned
+integers in hot loops: as signed ones each lookup carries numba's negative-index wraparound code (~4
+instructions, as many as the lookup's own), e.g. the TransNet filter's backward 0.95 -> 0.69 ms.
 
 Determinism: sequential loops compiled without fast-math (value iteration's A = 5 forward with one exception,
 ``contract``: a multiply and the add after it may become one FMA), so the same inputs give the same bits on
