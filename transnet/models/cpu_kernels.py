@@ -469,9 +469,9 @@ def _fold_taps(taps, nbm, dv):  # pragma: no cover - compiled
 @kernel
 def _lane_table_gradient(grad_q, last_v, nbt, classes, grad_table):  # pragma: no cover - compiled
     """Step K of ``vi_backward`` with per-lane classes: grad_table[c(p, b), a, n] += V_{K-1}(nb(n, p), b) dQ_K(a, p, b),
-    cells, lanes, actions and taps in turn. The cell's neighbour rows and the lane's class are hoisted as unsigned
-    indices: a class loaded from memory as a signed index costs negative-index wraparound code at each of its 45
-    adds, and a neighbour row read from ``nbt`` at each use (~2x faster, the same bits)."""
+    cells, lanes, actions and taps in turn (the same adds in the same order as before: the same bits), the cell's
+    neighbour rows and the lane's class hoisted as unsigned indices. Bound by its 45 read-modify-writes per (cell,
+    lane): as fast as the inline loop it replaced (0.455 against 0.458 ms at B = 104, 10x10, 16 classes)."""
     num_actions, cells, batch = grad_q.shape
     for p in range(cells):
         r0, r1, r2, r3, r4, r5, r6, r7, r8 = (np.uint64(nbt[p, 0]), np.uint64(nbt[p, 1]), np.uint64(nbt[p, 2]),
@@ -560,8 +560,6 @@ def vi_backward(grad_q, table, kern, classes, nb, nbm, values, best, grad_reward
                     v_row, l_row = last_v[nb[n, p]], lane[a, n]
                     for b in range(batch):
                         l_row[b] += v_row[b] * g_row[b]
-    if not shared:  # per-lane classes: each lane adds to 45 different entries in turn, so the adds pipeline
-        _lane_table_gradient(grad_q, last_v, nbt, classes, grad_table)
     if shared:
         for a in range(num_actions):
             for n in range(9):
@@ -569,6 +567,8 @@ def vi_backward(grad_q, table, kern, classes, nb, nbm, values, best, grad_reward
                 for b in range(batch):
                     total += lane[a, n, b]
                 grad_table[0, a, n] += total
+    else:  # per-lane classes: each lane adds to 45 different entries in turn, so the adds pipeline
+        _lane_table_gradient(grad_q, last_v, nbt, classes, grad_table)
 
     for p in range(cells):
         for b in range(batch):
@@ -803,7 +803,10 @@ def _filter_step(flat, col, nb, exact, prev, z_t, pred_t, cur, total):  # pragma
 
 @kernel
 def _filter_step_keep(flat, col, nb, exact, prev, z_t, pred_t, cur, total, w_t):  # pragma: no cover - compiled
-    """``_filter_step``, and every gathered weight into w_t (P, 9, B) for the backward (the same sums: the same bits)."""
+    """``_filter_step``, and every gathered weight into w_t (P, 9, B) for the backward (the same sums: the same bits).
+
+    The same loop as ``_filter_step`` but for those stores, kept apart so that evaluation (no backward, T = 1, large
+    maps) does not pay them; a flag tested inside the vectorised lane loop instead was not measured."""
     cells, batch = z_t.shape
     zero = np.zeros(1, z_t.dtype)[0]
     for b in range(batch):
@@ -858,9 +861,9 @@ def _filter_table_gradient(du, prev, col, nb, exact, grad_flat, grad_t):  # prag
     """The table gradient of one step of ``filter_backward``: 9 different entries per lane in turn, so the adds
     pipeline. Paper-literal, one column per lane, its 9 taps adjacent in the transposed buffer grad_t (C*A, 9) (~20 %
     faster than grad_flat's columns); with ``exact`` each tap's column is its source cell's, into grad_flat (9, C*A).
-    Its own kernel with the cell's neighbour rows hoisted and the columns unsigned: as local arrays of
-    ``filter_backward`` the buffers were not ``noalias``, and signed indices loaded from memory carry wraparound code
-    at every add (~2x faster; the same adds in the same order, so the same bits)."""
+    Its own kernel with the cell's neighbour rows hoisted and the columns unsigned (as local arrays of
+    ``filter_backward`` the buffers were not ``noalias``): the same adds in the same order, so the same bits; the
+    filter's backward 0.90 -> 0.83 ms (median of 16 alternating rounds, within the noise of the minimum)."""
     cells, batch = du.shape
     for p in range(cells):
         r0, r1, r2, r3, r4, r5, r6, r7, r8 = (np.uint64(nb[0, p]), np.uint64(nb[1, p]), np.uint64(nb[2, p]),
