@@ -94,9 +94,11 @@ def _make_agent(args, sc):
 
     from transnet.evaluation.agents import NetworkAgent, load_authors, load_checkpoint, resolve_device
     from transnet.evaluation.evaluate import k_iterations
+    from transnet.heap import keep_heap
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    keep_heap()  # each batch's large arrays reuse the heap (transnet.heap)
     device = resolve_device(args.device)
     net, info = (load_checkpoint if args.agent == "network" else load_authors)(args.checkpoint)
     return NetworkAgent(net, k=k_iterations(sc, args.k), device=device), info

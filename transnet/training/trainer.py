@@ -32,6 +32,7 @@ from tqdm import tqdm
 
 from transnet.errors import TransnetError
 from transnet.io import atomic_write_json, atomic_write_text
+from transnet.heap import keep_heap
 from transnet.seeding import derive_seed
 from transnet.training import checkpoint as ckpt
 from transnet.training.config import (RuntimeConfig, TrainConfig, file_sha256, first_difference, identity,
@@ -266,6 +267,7 @@ class Trainer:
         cfg = self.cfg
         if self.runtime.threads:
             torch.set_num_threads(self.runtime.threads)
+        keep_heap()  # each step's large arrays reuse the heap instead of faulting in fresh pages (transnet.heap)
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = False
             torch.backends.cudnn.deterministic = True
