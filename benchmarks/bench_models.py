@@ -30,6 +30,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
+from transnet.heap import keep_heap
 from transnet.models import ModelConfig, build_model, direct_step
 from transnet.models.transition import class_map
 from transnet.training.optim import TF1RMSProp
@@ -156,6 +157,7 @@ def main() -> None:
           f"wall median [min, max] over {args.steps} steps (models taking turns, {CHUNK} steps each), and median "
           f"process CPU ms")
     kernel_choices = ["fused", "tensor"] if args.kernels == "both" else [args.kernels]
+    keep_heap()  # as the trainer does: each step's large arrays reuse the heap (transnet.heap)
     for threads in args.threads:
         torch.set_num_threads(threads)
         models = {}
