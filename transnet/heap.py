@@ -8,8 +8,7 @@ threshold is free there; either way the next step touches fresh pages, one minor
 costly in a VM. Measured (3 epochs of Grid 10x10 D, 2,000 x 5 trajectories, one thread, AMD EPYC Zen 1):
 TransNet took 608,552 minor faults and 2.66 s of system time, against 84,492 faults and 0.68 s with the heap
 kept, and a Grid D epoch 3.68 s instead of 4.71 s (medians of 12, alternating); QMDP-Net, without per-lane
-kernels, ~83,500 faults either way
-(``docs/models.md``, "Session 15").
+kernels, ~83,500 faults either way (``docs/models.md``, "Session 15").
 
 ``keep_heap`` raises both thresholds (``mallopt``) for the current process: arrays up to 32 MiB (glibc's
 largest mmap threshold on 64-bit) come from the heap, and the heap is trimmed only when 1 GiB is free at its
