@@ -31,8 +31,8 @@ import torch
 from tqdm import tqdm
 
 from transnet.errors import TransnetError
-from transnet.io import atomic_write_json, atomic_write_text
 from transnet.heap import keep_heap
+from transnet.io import atomic_write_json, atomic_write_text
 from transnet.seeding import derive_seed
 from transnet.training import checkpoint as ckpt
 from transnet.training.config import (RuntimeConfig, TrainConfig, file_sha256, first_difference, identity,
