@@ -45,7 +45,8 @@ def test_keep_heap_stops_the_refaulting():
     kept, faults_kept = _faults("keep")
     _, faults_default = _faults("default")
     assert kept == "True"
-    # 5 rounds x 40 MiB = 51,200 pages by default; a few hundred at most with the heap kept
+    # 5 rounds x 40 MiB = 51,200 pages at most; ~25,000 measured by default (glibc's dynamic mmap threshold
+    # keeps some), none with the heap kept
     assert faults_default > 10_000
     assert faults_kept < faults_default / 20
 

@@ -40,6 +40,6 @@ def keep_heap() -> bool:
                 libc = ctypes.CDLL("libc.so.6")
                 _DONE = bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(
                     libc.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))
-            except (OSError, AttributeError):  # no libc.so.6 or no mallopt: the defaults stay
-                _DONE = False
+            except (OSError, AttributeError):  # no libc.so.6 or no mallopt: the defaults stay (_DONE is False)
+                pass
     return _DONE
