@@ -2,18 +2,28 @@
 
     python benchmarks/bench_epoch.py [--baseline e8f0d79] [--domains grid10_d grid10_s]
                                      [--models qmdpnet transnet] [--rounds 2] [--epochs 2] [--threads 1]
-                                     [--data-dir /tmp/bench_epoch_data] [--no-kernels]
+                                     [--interleave epoch|process] [--data-dir /tmp/bench_epoch_data]
+                                     [--no-kernels]
 
 Real epochs through the training CLI (``python -m transnet train``): for each domain the training set
 of ``generate --split train --envs 2000 --per-env 5 --seed 0`` (made once with the working tree and kept
 in ``--data-dir``), both networks, ``--threads`` torch threads. The baseline revision is checked out
-into a temporary ``git worktree`` (removed at the end). Each (domain, network) runs ``--rounds`` times
-per tree, the two trees alternating (baseline first in even rounds, the working tree first in odd
-ones), so that both meet the same phases of a shared machine; within a round the networks take turns
-too (in reverse order in odd rounds), so that the TransNet / QMDP-Net ratio compares runs as close in
-time. A run trains 1 + ``--epochs`` epochs from scratch (seed 0); the first, which also compiles or
-loads the numba kernels, is not counted. The figures are the medians of the counted epochs (``seconds``
-of ``log.csv``, which times training + validation of an epoch and nothing else).
+into a temporary ``git worktree`` (removed at the end).
+
+``--interleave epoch`` (the default) takes turns epoch by epoch. For each domain one ``train`` process per
+(network, tree) runs its first epoch (which also compiles or loads the numba kernels, not counted) and
+then waits; the processes then run one epoch each in turn, in one order in even rounds and the reverse in
+odd ones, ``--rounds`` x ``--epochs`` rounds. A process waits inside ``Trainer._write_log`` (after the
+epoch's clock has stopped, before the next one starts; both trees have it), so the four epochs of a round
+are a few seconds apart and meet the same phase of a shared machine, where runs minutes apart met phases
+up to 1.5x apart. ``--interleave process`` is the earlier scheme: a fresh process of 1 + ``--epochs``
+epochs per (network, tree) and round, the trees alternating (baseline first in even rounds), the networks
+too (reversed in odd rounds).
+
+The figures are the medians of the counted epochs (``seconds`` of ``log.csv``, which times training +
+validation of an epoch and nothing else), and, because the epochs of a round are neighbours in time, the
+medians of the per-round ratios (baseline / new of one network, TransNet / QMDP-Net of one tree): a drift
+of the machine's speed that moves both epochs of a pair cancels in their ratio.
 
 The machine's one-thread float32 GEMM rate is probed twice in the same run (a 512x512x512 ``torch.mm``,
 best of several), and each hot kernel of both trees is timed at the training size (batch 100, 10x10,
@@ -57,13 +67,18 @@ KERNEL_FLOPS = {
 
 
 def cpu_model() -> str:
+    """The CPU's model name, with its family/model numbers and widest SIMD: a VM may name only "AMD EPYC", which
+    covers cores from Zen 1 (AVX2 at half width) to Zen 4 (AVX-512), several times apart in these kernels."""
     try:
+        info = {}
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+            key, _, value = line.partition(":")
+            info.setdefault(key.strip(), value.strip())
+        flags = info.get("flags", "").split()
+        simd = next((f for f in ("avx512f", "avx2", "avx", "sse4_2") if f in flags), "no AVX")
+        return f"{info['model name']} (family {info.get('cpu family', '?')} model {info.get('model', '?')}, {simd})"
+    except (OSError, KeyError):
+        return platform.processor() or platform.machine()
 
 
 # --- probes (run inside a tree, as a subprocess) ---------------------------------------------------------------
@@ -176,13 +191,125 @@ def train_epochs(tree: Path, data: Path, model: str, epochs: int, threads: int, 
     return per_epoch[1:]
 
 
+# --- epoch by epoch: train processes that wait between epochs ---------------------------------------------------
+
+
+def gate_main(report_fd: int, train_args: list[str]) -> None:
+    """``transnet train`` of the tree on sys.path, which after each epoch's log row reports the row's cumulative
+    ``seconds`` on ``report_fd`` and waits for a line on stdin before going on to the next epoch. The wait is in
+    ``Trainer._write_log``, after the epoch's clock has stopped and before the next epoch's starts."""
+    from transnet.cli import main as cli_main
+    from transnet.training import trainer
+
+    report = os.fdopen(report_fd, "w")
+    write_log = trainer.Trainer._write_log
+
+    def gated(self, rows):
+        write_log(self, rows)
+        report.write(f"{rows[-1]['seconds']!r}\n")
+        report.flush()
+        if not sys.stdin.readline():  # the benchmark went away
+            raise SystemExit(1)
+
+    trainer.Trainer._write_log = gated
+    raise SystemExit(cli_main(train_args))
+
+
+class GatedRun:
+    """A fresh ``train`` run of 1 + ``epochs`` epochs in ``tree`` that runs its first epoch at once and each
+    further one when ``next_epoch`` is called, which returns that epoch's seconds."""
+
+    def __init__(self, tree: Path, data: Path, model: str, epochs: int, threads: int, scratch: Path):
+        out = Path(tempfile.mkdtemp(dir=scratch))
+        self.label = f"{model} in {tree}"
+        self.err_path = out / "stderr.txt"
+        env = dict(os.environ, PYTHONPATH=str(tree))
+        env.pop("TRANSNET_KERNELS", None)
+        r, w = os.pipe()
+        with open(self.err_path, "w") as err:
+            self.proc = subprocess.Popen(
+                [sys.executable, str(Path(__file__).resolve()), "--gate", str(w), "train", "--data", str(data),
+                 "--model", model, "--out-dir", str(out / "run"), "--seed", "0", "--threads", str(threads),
+                 "--max-epochs", str(epochs + 1), "--snapshot-every", "100000", "--no-progress", "--device", "cpu"],
+                cwd=tree, env=env, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=err, pass_fds=(w,),
+                text=True)
+        os.close(w)
+        self.reports = os.fdopen(r)
+        self.seconds = 0.0
+
+    def wait_epoch(self) -> float:
+        line = self.reports.readline()
+        if not line:
+            rc = self.proc.wait()
+            tail = self.err_path.read_text().strip().splitlines()[-5:]
+            raise RuntimeError(f"bench_epoch: train ({self.label}) exited with {rc}: " + " | ".join(tail))
+        cumulative = float(line)
+        seconds, self.seconds = cumulative - self.seconds, cumulative
+        return seconds
+
+    def next_epoch(self) -> float:
+        self.proc.stdin.write("go\n")
+        self.proc.stdin.flush()
+        return self.wait_epoch()
+
+    def finish(self) -> None:
+        """Let the run end after its last epoch (untimed) and check that it ended well."""
+        self.proc.stdin.write("go\n")
+        self.proc.stdin.close()
+        if self.proc.wait() != 0:
+            tail = self.err_path.read_text().strip().splitlines()[-5:]
+            raise RuntimeError(f"bench_epoch: train ({self.label}) exited with {self.proc.returncode}: "
+                               + " | ".join(tail))
+        self.reports.close()
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self.reports.close()
+
+
+def turn_order(jobs: list, rounds: int) -> list[list]:
+    """The jobs' order in each round: as given in even rounds, reversed in odd ones (so that a steady drift of
+    the machine's speed favours no job)."""
+    return [list(jobs) if r % 2 == 0 else list(jobs)[::-1] for r in range(rounds)]
+
+
+def interleaved_epochs(jobs: dict, rounds: int, threads: int, scratch: Path) -> dict:
+    """{key: (tree, data, model)} -> {key: seconds of ``rounds`` counted epochs, in round order}, one process per
+    key taking turns epoch by epoch (``turn_order``). The first epochs (not counted) run one process at a time."""
+    runs, times = {}, {key: [] for key in jobs}
+    try:
+        for key, (tree, data, model) in jobs.items():
+            runs[key] = GatedRun(tree, data, model, rounds, threads, scratch)
+            runs[key].wait_epoch()  # the warm-up epoch: kernels compiled or loaded
+        for order in turn_order(list(jobs), rounds):
+            for key in order:
+                times[key].append(runs[key].next_epoch())
+        for run in runs.values():
+            run.finish()
+    finally:
+        for run in runs.values():
+            run.kill()
+    return times
+
+
+def paired_ratio(num: list[float], den: list[float]) -> float:
+    """The median of the per-round ratios num[i] / den[i] (epochs of one round are neighbours in time)."""
+    return statistics.median(a / b for a, b in zip(num, den))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--baseline", default="e8f0d79", help="git revision to compare against (default e8f0d79)")
     ap.add_argument("--domains", nargs="+", default=["grid10_d", "grid10_s"])
     ap.add_argument("--models", nargs="+", default=["qmdpnet", "transnet"], choices=["qmdpnet", "transnet"])
-    ap.add_argument("--rounds", type=int, default=2, help="runs per (domain, network, tree), trees alternating")
-    ap.add_argument("--epochs", type=int, default=2, help="counted epochs per run (after one warm-up epoch)")
+    ap.add_argument("--rounds", type=int, default=2,
+                    help="rounds per domain (with --interleave process: fresh runs per (network, tree))")
+    ap.add_argument("--epochs", type=int, default=2,
+                    help="counted epochs per round and (network, tree) (after one warm-up epoch per process)")
+    ap.add_argument("--interleave", choices=["epoch", "process"], default="epoch",
+                    help="take turns epoch by epoch in long-lived processes (default), or run by run")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--envs", type=int, default=2000)
     ap.add_argument("--per-env", type=int, default=5)
@@ -192,6 +319,8 @@ def main() -> None:
                          "default: a temporary one, removed at the end")
     ap.add_argument("--no-kernels", action="store_true", help="skip the GEMM and kernel probes")
     ap.add_argument("--probe", action="store_true", help=argparse.SUPPRESS)  # internal: run the probes here
+    if len(sys.argv) > 2 and sys.argv[1] == "--gate":  # internal: a train process taking turns
+        gate_main(int(sys.argv[2]), sys.argv[3:])
     args = ap.parse_args()
     if args.probe:
         probe_main(args)
@@ -207,7 +336,7 @@ def main() -> None:
     print(f"CPU: {cpu_model()} ({os.cpu_count()} CPUs), load average {load:.2f}; python {platform.python_version()}")
     print(f"working tree {REPO} (HEAD {head}{', modified' if dirty else ''}) vs baseline {args.baseline} ({rev}); "
           f"threads {args.threads}; {args.envs} envs x {args.per_env} trajectories; {args.rounds} rounds x "
-          f"{args.epochs} counted epochs per tree (after 1 warm-up epoch each)", flush=True)
+          f"{args.epochs} counted epochs per tree (after 1 warm-up epoch each), turns by {args.interleave}", flush=True)
     datasets = {d: ensure_dataset(args.data_dir, d, args.envs, args.per_env) for d in args.domains}
 
     scratch = Path(tempfile.mkdtemp(prefix="bench_epoch_"))
@@ -234,12 +363,19 @@ def main() -> None:
             # compares runs as close in time as the speed-ups do (a shared VM's speed drifts by 10-20 % over minutes)
             for model in args.models:
                 results[(domain, model)] = {name: [] for name in trees}
-            for r in range(args.rounds):
-                order = ["baseline", "new"] if r % 2 == 0 else ["new", "baseline"]
-                for model in (args.models if r % 2 == 0 else args.models[::-1]):
-                    for name in order:
-                        results[(domain, model)][name] += train_epochs(trees[name], datasets[domain], model,
-                                                                       args.epochs, args.threads, scratch)
+            if args.interleave == "epoch":
+                jobs = {(model, name): (tree, datasets[domain], model) for model in args.models
+                        for name, tree in trees.items()}
+                times = interleaved_epochs(jobs, args.rounds * args.epochs, args.threads, scratch)
+                for (model, name), secs in times.items():
+                    results[(domain, model)][name] = secs
+            else:
+                for r in range(args.rounds):
+                    order = ["baseline", "new"] if r % 2 == 0 else ["new", "baseline"]
+                    for model in (args.models if r % 2 == 0 else args.models[::-1]):
+                        for name in order:
+                            results[(domain, model)][name] += train_epochs(trees[name], datasets[domain], model,
+                                                                           args.epochs, args.threads, scratch)
             for model in args.models:
                 times = results[(domain, model)]
                 b, n = statistics.median(times["baseline"]), statistics.median(times["new"])
@@ -254,28 +390,34 @@ def main() -> None:
         subprocess.run(["rm", "-rf", str(scratch)], check=False)
 
     print()
-    print(f"seconds per epoch (median of {args.rounds * args.epochs}; min-max in brackets), threads {args.threads}")
-    print(f"{'domain':9s} {'network':9s} {'baseline':>22s} {'new':>22s} {'speed-up':>9s}")
-    ok = True
+    print(f"seconds per epoch (median of {args.rounds * args.epochs}; min-max in brackets), threads {args.threads}, "
+          f"turns by {args.interleave}; speed-up as the ratio of the medians and as the median of the per-round "
+          f"ratios (paired)")
+    print(f"{'domain':9s} {'network':9s} {'baseline':>22s} {'new':>22s} {'speed-up':>9s} {'paired':>7s}")
+    ok = {"medians": True, "paired": True}
     for (domain, model), times in results.items():
         b, n = statistics.median(times["baseline"]), statistics.median(times["new"])
-        ok &= b / n >= 2
+        paired = paired_ratio(times["baseline"], times["new"])
+        ok["medians"] &= b / n >= 2
+        ok["paired"] &= paired >= 2
         print(f"{domain:9s} {model:9s} {b:8.3f} [{min(times['baseline']):.2f}-{max(times['baseline']):.2f}]   "
-              f"{n:8.3f} [{min(times['new']):.2f}-{max(times['new']):.2f}]   {b / n:8.2f}x")
-    print("TransNet / QMDP-Net per epoch:")
-    ratio_ok = True
+              f"{n:8.3f} [{min(times['new']):.2f}-{max(times['new']):.2f}]   {b / n:8.2f}x {paired:6.2f}x")
+    print("TransNet / QMDP-Net per epoch (ratio of the medians; paired):")
+    ratio_ok = {"medians": True, "paired": True}
     for domain in args.domains:
         if (domain, "qmdpnet") in results and (domain, "transnet") in results:
             line = []
             for name in trees:
-                r = statistics.median(results[(domain, "transnet")][name]) / statistics.median(
-                    results[(domain, "qmdpnet")][name])
-                line.append(f"{name} {r:.2f}")
+                t, q = results[(domain, "transnet")][name], results[(domain, "qmdpnet")][name]
+                r, rp = statistics.median(t) / statistics.median(q), paired_ratio(t, q)
+                line.append(f"{name} {r:.2f}; {rp:.2f}")
                 if name == "new":
-                    ratio_ok &= r <= 1.2
+                    ratio_ok["medians"] &= r <= 1.2
+                    ratio_ok["paired"] &= rp <= 1.2
             print(f"  {domain:9s} " + ", ".join(line))
-    print(f"goals: >= 2x faster than the baseline everywhere: {'met' if ok else 'NOT met'}; "
-          f"TransNet / QMDP-Net <= 1.2: {'met' if ratio_ok else 'NOT met'}")
+    for how in ("medians", "paired"):
+        print(f"goals ({how}): >= 2x faster than the baseline everywhere: {'met' if ok[how] else 'NOT met'}; "
+              f"TransNet / QMDP-Net <= 1.2: {'met' if ratio_ok[how] else 'NOT met'}")
 
     if probes:
         print()
