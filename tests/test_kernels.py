@@ -370,3 +370,37 @@ def test_every_kernel_is_compiled_with_noalias():
     header = next(line for line in fresh.inspect_llvm(fresh.signatures[0]).splitlines() if line.startswith("define"))
     data_args = [arg for arg in header.split(",") if "%arg.a.4" in arg or "%arg.out.4" in arg]  # the data pointers
     assert len(data_args) == 2 and all("noalias" in arg for arg in data_args), header
+
+
+def test_slp_kernel_is_vectorised_with_the_same_bits():
+    """``kernel(slp=True)`` turns on LLVM's SLP vectoriser for that kernel's compilation only: the step-K table
+    gradient of TransNet's value iteration then adds a lane's nine taps with vector instructions (without it numba
+    leaves them scalar), gives the same bits as without it, and numba's global setting is left as it was."""
+    import numpy as np
+    from numba.core import config as numba_config
+
+    from transnet.models import cpu_kernels
+
+    assert cpu_kernels._lane_table_gradient._compiler.compile.__name__ == "compile_slp"  # the hook is in place
+    before = numba_config.SLP_VECTORIZE
+    rng = np.random.default_rng(0)
+    grad_q = rng.standard_normal((5, 12, 16)).astype(np.float32)
+    last_v = rng.standard_normal((13, 16)).astype(np.float32)
+    nbt = rng.integers(0, 13, (12, 9))
+    classes = rng.integers(0, 16, (12, 16))
+    func = cpu_kernels._lane_table_gradient.py_func
+    outs, irs = {}, {}
+    for slp in (False, True):
+        fresh = cpu_kernels.kernel(func, cache=False, slp=slp)  # not cached: numba only shows the IR it compiled
+        outs[slp] = np.zeros((16, 5, 9), np.float32)
+        fresh(grad_q, last_v, nbt, classes, outs[slp])
+        irs[slp] = fresh.inspect_llvm(fresh.signatures[0])
+    assert numba_config.SLP_VECTORIZE == before
+    assert np.array_equal(outs[True].view(np.uint32), outs[False].view(np.uint32))
+    want = np.zeros((16, 5, 9), np.float64)
+    for p in range(12):
+        for b in range(16):
+            want[classes[p, b]] += grad_q[:, p, b, None] * last_v[nbt[p], b][None, :]
+    np.testing.assert_allclose(outs[True], want, rtol=1e-5, atol=1e-5)
+    vector_adds = lambda ir: sum("fadd <" in line for line in ir.splitlines())  # noqa: E731
+    assert vector_adds(irs[True]) > 0 and vector_adds(irs[False]) == 0

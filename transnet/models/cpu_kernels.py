@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit as _numba_njit
+from numba.core import config as _numba_config
 
 
 def _with_noalias(flags):
@@ -52,7 +53,21 @@ def _with_noalias(flags):
     return flags
 
 
-def kernel(func=None, *, cache: bool = True, contract: bool = False):
+def _compile_with_slp(compile_):
+    """``_FunctionCompiler.compile`` with numba's SLP vectoriser on for this compilation only (see ``kernel``)."""
+
+    def compile_slp(args, return_type):
+        before = _numba_config.SLP_VECTORIZE
+        _numba_config.SLP_VECTORIZE = 1  # read by numba's pass builders during this compilation
+        try:
+            return compile_(args, return_type)
+        finally:
+            _numba_config.SLP_VECTORIZE = before
+
+    return compile_slp
+
+
+def kernel(func=None, *, cache: bool = True, contract: bool = False, slp: bool = False):
     """``numba.njit(cache=True, nogil=True)``, and LLVM ``noalias`` on the function's array arguments.
 
     Without ``noalias`` LLVM must assume that any two array arguments may overlap, so before each vectorised
@@ -69,14 +84,25 @@ def kernel(func=None, *, cache: bool = True, contract: bool = False):
     fast-math flag, nothing else: no reassociation, NaN and infinity semantics kept). Only for value iteration's
     forward sums, where it saves ~15 % (one instruction instead of two per kernel tap); it changes the last bits
     (one rounding instead of two), deterministically on a given machine.
+
+    ``slp=True`` compiles the kernel with LLVM's SLP vectoriser, which numba leaves off by default (numba PR
+    #8852, after miscompilations reported against it). It packs straight-line operations on adjacent elements
+    into vector ones: in ``_lane_table_gradient`` each lane adds into the nine adjacent taps of a table row, nine
+    scalar read-modify-writes that become vector ones. Elementwise, so the same operations in the same order:
+    the same bits (``test_kernels`` checks that the kernel is vectorised and matches the one compiled without it
+    bit for bit). Only where it was measured to help: on for every kernel, it slowed value iteration and gained
+    nothing per epoch (Zen 1). Set for the kernel's own compilation only (its callers and callees keep numba's
+    default); where the compiler hook is missing (another numba) the kernel compiles without it.
     """
     if func is None:  # @kernel(contract=True)
-        return lambda f: kernel(f, cache=cache, contract=contract)
+        return lambda f: kernel(f, cache=cache, contract=contract, slp=slp)
     options = {"fastmath": {"contract"}} if contract else {}
     dispatcher = _numba_njit(cache=cache, nogil=True, **options)(func)
     compiler = getattr(dispatcher, "_compiler", None)
     if compiler is not None and hasattr(compiler, "_customize_flags"):
         compiler._customize_flags = _with_noalias
+    if slp and compiler is not None and hasattr(compiler, "compile") and hasattr(_numba_config, "SLP_VECTORIZE"):
+        compiler.compile = _compile_with_slp(compiler.compile)
     return dispatcher
 
 
@@ -102,29 +128,26 @@ def cell_kernels_blocked(table, classes):  # pragma: no cover - compiled
     """table (C, A, 9), classes (P, B) with B a multiple of 8 -> (P, B // 8, A*9, 8): the kernel each cell uses
     for each action, lane-blocked. Entry [p, j, a*9 + n, l] is lane 8j + l's kernel for action a, tap n, so the
     45 kernels of one vector of 8 lanes are one contiguous 1,440-byte block, at constant offsets from one
-    pointer (value iteration's per-lane loop, ``_vi5_lane_*``). Filled one (action, tap) row of a block at a time
-    from the transposed table, whose row of C values the 8 lookups share (~10 % faster than a lane at a time)."""
+    pointer (value iteration's per-lane loop, ``_vi5_lane_*``). Filled a lane at a time: its class's 45
+    contiguous table entries written at a stride of 8 into the block (on a Zen 4 core 0.17 ms at B = 104, 10x10,
+    16 classes, against 0.24-0.36 ms for one (action, tap) row of the transposed table at a time, eight lookups
+    each: the same copies, so the same bits)."""
     num_actions = table.shape[1]
     cells, batch = classes.shape
     if batch % 8 != 0:
         raise ValueError("cell_kernels_blocked: the lanes must be padded to a multiple of 8 (value_iteration does)")
     blocks = batch // 8
     taps = num_actions * 9
-    by_tap = np.ascontiguousarray(table.reshape(table.shape[0], taps).T)  # (A*9, C)
+    flat = table.reshape(table.shape[0], taps)  # (C, A*9)
     kern = np.empty((cells, blocks, taps, 8), table.dtype)
     for p in range(cells):
         cls = classes[p]
         for j in range(blocks):
-            # unsigned: the lookups below carry no negative-index wraparound code
-            c0, c1, c2, c3 = (np.uint64(cls[8 * j]), np.uint64(cls[8 * j + 1]), np.uint64(cls[8 * j + 2]),
-                              np.uint64(cls[8 * j + 3]))
-            c4, c5, c6, c7 = (np.uint64(cls[8 * j + 4]), np.uint64(cls[8 * j + 5]), np.uint64(cls[8 * j + 6]),
-                              np.uint64(cls[8 * j + 7]))
             out = kern[p, j]
-            for t in range(taps):
-                row = by_tap[t]
-                out[t, 0], out[t, 1], out[t, 2], out[t, 3] = row[c0], row[c1], row[c2], row[c3]
-                out[t, 4], out[t, 5], out[t, 6], out[t, 7] = row[c4], row[c5], row[c6], row[c7]
+            for l in range(8):
+                src = flat[np.uint64(cls[8 * j + l])]  # unsigned: no negative-index wraparound code
+                for t in range(taps):
+                    out[t, l] = src[t]
     return kern
 
 
@@ -466,12 +489,13 @@ def _fold_taps(taps, nbm, dv):  # pragma: no cover - compiled
                                     + taps[m8, j, 8, l])
 
 
-@kernel
+@kernel(slp=True)
 def _lane_table_gradient(grad_q, last_v, nbt, classes, grad_table):  # pragma: no cover - compiled
     """Step K of ``vi_backward`` with per-lane classes: grad_table[c(p, b), a, n] += V_{K-1}(nb(n, p), b) dQ_K(a, p, b),
     cells, lanes, actions and taps in turn (the same adds in the same order as before: the same bits), the cell's
     neighbour rows and the lane's class hoisted as unsigned indices. Bound by its 45 read-modify-writes per (cell,
-    lane): as fast as the inline loop it replaced (0.455 against 0.458 ms at B = 104, 10x10, 16 classes)."""
+    lane), which LLVM's SLP vectoriser (``kernel(slp=True)``) packs nine at a time: 0.19-0.20 -> 0.12 ms at B = 104,
+    10x10, 16 classes (Zen 4; 0.22-0.27 -> 0.13 ms on Zen 1), the same bits."""
     num_actions, cells, batch = grad_q.shape
     for p in range(cells):
         r0, r1, r2, r3, r4, r5, r6, r7, r8 = (np.uint64(nbt[p, 0]), np.uint64(nbt[p, 1]), np.uint64(nbt[p, 2]),
