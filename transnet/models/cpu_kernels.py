@@ -129,9 +129,9 @@ def cell_kernels_blocked(table, classes):  # pragma: no cover - compiled
     for each action, lane-blocked. Entry [p, j, a*9 + n, l] is lane 8j + l's kernel for action a, tap n, so the
     45 kernels of one vector of 8 lanes are one contiguous 1,440-byte block, at constant offsets from one
     pointer (value iteration's per-lane loop, ``_vi5_lane_*``). Filled a lane at a time: its class's 45
-    contiguous table entries written at a stride of 8 into the block (on a Zen 4 core 0.17 ms at B = 104, 10x10,
-    16 classes, against 0.24-0.36 ms for one (action, tap) row of the transposed table at a time, eight lookups
-    each: the same copies, so the same bits)."""
+    contiguous table entries written at a stride of 8 into the block. On a Zen 4 core 0.21 against 0.42 ms (median,
+    B = 104, 10x10, 16 classes) for one (action, tap) row of the transposed table at a time with eight lookups
+    each, which had been 5-10 % the faster on Zen 1 (be3d048). The same copies, so the same bits."""
     num_actions = table.shape[1]
     cells, batch = classes.shape
     if batch % 8 != 0:
