@@ -404,3 +404,42 @@ def test_slp_kernel_is_vectorised_with_the_same_bits():
     np.testing.assert_allclose(outs[True], want, rtol=1e-5, atol=1e-5)
     vector_adds = lambda ir: sum("fadd <" in line for line in ir.splitlines())  # noqa: E731
     assert vector_adds(irs[True]) > 0 and vector_adds(irs[False]) == 0
+
+
+def _host_avx512() -> bool:
+    try:
+        from transnet.models import cpu_permute
+    except ImportError:  # numba missing: nothing fused runs
+        return False
+    return cpu_permute.HOST_AVX512
+
+
+avx512 = pytest.mark.skipif(not _host_avx512(), reason="cpu_permute needs AVX-512F; this CPU runs the portable "
+                                                      "kernels only")
+
+
+@avx512
+@pytest.mark.parametrize("batch", [100, 24, 16])  # 100 -> 104 lanes and 24: the last 16-lane vector overlaps
+def test_permute_value_iteration_gives_the_portable_kernels_bits(monkeypatch, batch):
+    """TransNet's value iteration with the kernels looked up by vpermps (cpu_permute) against the materialised
+    per-lane kernels (cell_kernels_blocked): Q_K, the kept values and argmaxes, and both gradients, bit for bit."""
+    import numpy as np
+
+    from transnet.models import cpu_permute, value_iteration as vi
+
+    rng = np.random.default_rng(batch)
+    height, width, k = 6, 7, 9
+    reward = rng.standard_normal((5, height * width, batch)).astype(np.float32)
+    table = rng.random((16, 5, 9)).astype(np.float32)
+    classes = rng.integers(0, 16, (height * width, batch))
+    grad_q = rng.standard_normal((5, height * width, batch)).astype(np.float32)
+    out = {}
+    for flag in ("1", "0"):
+        monkeypatch.setenv("TRANSNET_AVX512", flag)
+        q, state = vi.fused_forward(reward, table, classes, height, width, k, True)
+        assert (state[-1] is not None) == (flag == "1")  # the path taken
+        out[flag] = (q, state[3], state[4], *vi.fused_backward(state, grad_q))
+    for fast, portable in zip(out["1"], out["0"]):
+        assert fast.dtype == portable.dtype and np.array_equal(fast.view(np.uint8), portable.view(np.uint8))
+    assert not cpu_permute.usable(17, 5, 104) and not cpu_permute.usable(16, 4, 104)  # 17 classes, 4 actions
+    assert not cpu_permute.usable(16, 5, 8)  # fewer lanes than one vector

@@ -519,10 +519,13 @@ def _lane_table_gradient(grad_q, last_v, nbt, classes, grad_table):  # pragma: n
 
 
 @kernel
-def vi_backward(grad_q, table, kern, classes, nb, nbm, values, best, grad_reward, grad_table):  # pragma: no cover
+def vi_backward(grad_q, table, kern, classes, nb, nbm, values, best, grad_reward, grad_table,
+                step_taps):  # pragma: no cover - compiled
     """grad_q (A, P, B) = dL/dQ_K -> grad_reward (A, P, B) (written) and grad_table (C, A, 9) (added to,
     pass zeros). ``nb`` and ``nbm`` (9, P): ``transition.neighbour_index``, plain and mirrored. ``values`` (K, P+1, B) and ``best`` (K-1, P, B) as ``vi_forward`` wrote them (all rows
-    kept); ``kern`` and ``classes`` as given to it (classes all 0 for QMDP-Net).
+    kept); ``kern`` and ``classes`` as given to it (classes all 0 for QMDP-Net). ``step_taps``: step K's taps
+    (below) when the caller computed them (``cpu_permute.step_taps_perm``, which then passes a (1, 1, 45, 8)
+    placeholder for ``kern``), else an empty array.
 
     For k < K, dQ_k = onehot(best_k) dV_k, so dV_{k-1} = fold(K_{best_k} dV_k) and a lane's R and table
     gradients are filed under the action it used at k. That action rarely changes from one iteration to
@@ -559,8 +562,11 @@ def vi_backward(grad_q, table, kern, classes, nb, nbm, values, best, grad_reward
     taps_first = per_lane and num_actions == 5
     if taps_first:  # per-lane kernels: each cell's 9 taps summed over the actions, then gathered into dV
         blocks = batch // 8
-        taps = np.zeros((cells + 1) * blocks * 72, dtype)  # (P+1, B/8, 9, 8) lane-blocked; cell P: zero
-        _vi5_step_taps(grad_q, kern, taps)
+        if step_taps.size > 0:
+            taps = step_taps
+        else:
+            taps = np.zeros((cells + 1) * blocks * 72, dtype)  # (P+1, B/8, 9, 8) lane-blocked; cell P: zero
+            _vi5_step_taps(grad_q, kern, taps)
         _fold_taps(taps.reshape(cells + 1, blocks, 9, 8), nbm, dv)
     for p in range(cells):
         for a in range(0 if taps_first else num_actions):  # else: each (action, tap) added into the reached row
