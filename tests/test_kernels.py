@@ -443,3 +443,29 @@ def test_permute_value_iteration_gives_the_portable_kernels_bits(monkeypatch, ba
         assert fast.dtype == portable.dtype and np.array_equal(fast.view(np.uint8), portable.view(np.uint8))
     assert not cpu_permute.usable(17, 5, 104) and not cpu_permute.usable(16, 4, 104)  # 17 classes, 4 actions
     assert not cpu_permute.usable(16, 5, 8)  # fewer lanes than one vector
+    assert not cpu_permute.usable(16, 5, 104, np.float64)  # the vector bodies are float32
+
+
+@avx512
+@pytest.mark.parametrize("batch, exact", [(100, False), (100, True), (24, False), (16, True)])
+def test_permute_filter_gives_the_portable_kernels_bits(monkeypatch, batch, exact):
+    """The belief filter's several-class forward with its weights looked up by permutes (cpu_permute) against the
+    portable kernel: beliefs and all gradients bit for bit (the backward reads the weights the forward kept)."""
+    from transnet.models import cpu_permute
+
+    calls, permuted = [], cpu_permute.filter_forward_perm
+    monkeypatch.setattr(cpu_permute, "filter_forward_perm", lambda *args: (calls.append(1), permuted(*args)))
+    out = {}
+    for flag in ("1", "0"):
+        monkeypatch.setenv("TRANSNET_AVX512", flag)
+        table, classes, b0, actions, z_obs = filter_inputs(16, batch, batch=batch, height=6, width=7,
+                                                           dtype=torch.float32)
+        inputs = [x.requires_grad_() for x in (table, b0, z_obs)]
+        beliefs = filter_beliefs(table, classes, b0, actions, z_obs, exact=exact, backend="fused")
+        grad = torch.randn(beliefs.shape, generator=torch.Generator().manual_seed(1))
+        out[flag] = (beliefs, *torch.autograd.grad(beliefs, inputs, grad))
+    assert calls == [1]  # the permute path ran with the flag set, and only then
+    for fast, portable in zip(out["1"], out["0"]):
+        assert torch.equal(fast.view(torch.int32), portable.view(torch.int32))
+    assert not cpu_permute.filter_usable(81, 100) and not cpu_permute.filter_usable(80, 15)
+    assert not cpu_permute.filter_usable(80, 100, "float64")

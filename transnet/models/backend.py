@@ -18,6 +18,7 @@ import torch
 CHOICES = ("auto", "fused", "tensor")
 CPU = torch.device("cpu")  # the fused kernels' device: their numpy inputs (e.g. neighbour indices) are made here
 _KERNELS = None  # the imported ``cpu_kernels`` module, False once its import has failed
+_PERMUTE = None  # the imported ``cpu_permute`` module, False once its import has failed
 
 
 def cpu_kernels():
@@ -31,6 +32,19 @@ def cpu_kernels():
             module = False
         _KERNELS = module
     return _KERNELS or None
+
+
+def cpu_permute():
+    """The module ``cpu_permute`` (TransNet's per-lane kernels by permute on AVX-512 CPUs; whether it can run is
+    its ``usable``/``filter_usable``), or None where it cannot be imported: the portable kernels run instead."""
+    global _PERMUTE
+    if _PERMUTE is None:
+        try:
+            from transnet.models import cpu_permute as module
+        except ImportError:  # no numba, or a numba/llvmlite without what it needs
+            module = False
+        _PERMUTE = module
+    return _PERMUTE or None
 
 
 def use_fused(*tensors: torch.Tensor, choice: str | None = None) -> bool:

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from transnet.models.backend import CPU, cpu_kernels, use_fused
+from transnet.models.backend import CPU, cpu_kernels, cpu_permute, use_fused
 from transnet.models.transition import neighbour_index, predict
 
 
@@ -46,6 +46,17 @@ def _cell_major_inputs(table, classes, b0, actions, height, width, dtype, keep):
     return flat, num_actions, classes_cm, nb, actions_cm, beliefs, pred, sums, wts
 
 
+def _filter_forward(kernels, flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums, wts):
+    """``kernels.filter_forward``, or ``cpu_permute``'s where it runs: several classes with the weights kept for a
+    backward, on an AVX-512 CPU (the same bits, ~2x faster at B = 100, 10x10, T = 4)."""
+    perm = cpu_permute() if wts.shape[0] > 0 and z_obs.dtype == flat.dtype else None
+    if perm is not None and perm.filter_usable(flat.shape[1], z_obs.shape[2], flat.dtype):
+        perm.filter_forward_perm(perm.filter_columns(flat), num_actions, classes_cm, nb, actions_cm, z_obs, beliefs,
+                                 exact, pred, sums, wts)
+    else:
+        kernels.filter_forward(flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums, wts)
+
+
 class _FusedFilter(torch.autograd.Function):
     @staticmethod
     def forward(ctx, table, classes, b0, actions, z_obs, height, width, exact):
@@ -56,8 +67,8 @@ class _FusedFilter(torch.autograd.Function):
         flat, num_actions, classes_cm, nb, actions_cm, beliefs, pred, sums, wts = _cell_major_inputs(
             table.detach().numpy(), classes.numpy(), b0.detach().numpy(), actions.numpy(), height, width, z_cm.dtype,
             keep)
-        cpu_kernels().filter_forward(flat, num_actions, classes_cm, nb, actions_cm, z_cm, beliefs, exact, pred, sums,
-                                     wts)
+        _filter_forward(cpu_kernels(), flat, num_actions, classes_cm, nb, actions_cm, z_cm, beliefs, exact, pred,
+                        sums, wts)
         if keep:
             ctx.state = (flat, num_actions, classes_cm, nb, actions_cm, z_cm, beliefs, exact, pred, sums, wts)
         return torch.from_numpy(beliefs[1:, :cells]).permute(2, 0, 1).contiguous()
@@ -103,7 +114,7 @@ def filter_policy_forward(table, classes, b0, actions, z_rows, inverse, w_kinds,
     obs_cm = np.ascontiguousarray(obs_index.T)  # (T, B)
     z_obs = np.empty((steps, cells, batch), dtype)
     kernels.gather_observations(obs_table, obs_cm, inverse_cm, z_obs)
-    kernels.filter_forward(flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums, wts)
+    _filter_forward(kernels, flat, num_actions, classes_cm, nb, actions_cm, z_obs, beliefs, exact, pred, sums, wts)
     policy = np.empty((steps, q_cm.shape[0], batch), dtype)
     kernels.policy_forward(q_cm, beliefs, policy)
     last = np.ascontiguousarray(beliefs[steps, :cells].T)

@@ -34,7 +34,7 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from transnet.models.cpu_kernels import _vi5_first, kernel
+from transnet.models.cpu_kernels import _columns, _normalise_step, _vi5_first, kernel
 
 LANES = 16  # float32 lanes of one 512-bit vector
 MAX_CLASSES = 16  # table columns held in one 512-bit register
@@ -52,10 +52,14 @@ def _host_has_avx512() -> bool:
 HOST_AVX512 = _host_has_avx512()
 
 
-def usable(num_classes: int, num_actions: int, lanes: int) -> bool:
-    """Whether ``vi_forward_perm``/``step_taps_perm`` can run here for these sizes."""
-    return (HOST_AVX512 and os.environ.get("TRANSNET_AVX512", "1") != "0" and num_actions == 5
-            and num_classes <= MAX_CLASSES and lanes >= LANES)
+def _enabled(dtype) -> bool:
+    return HOST_AVX512 and os.environ.get("TRANSNET_AVX512", "1") != "0" and np.dtype(dtype) == np.float32
+
+
+def usable(num_classes: int, num_actions: int, lanes: int, dtype=np.float32) -> bool:
+    """Whether ``vi_forward_perm``/``step_taps_perm`` can run here for these sizes (float32 only: the vector
+    bodies are written for 16 float32 lanes)."""
+    return _enabled(dtype) and num_actions == 5 and num_classes <= MAX_CLASSES and lanes >= LANES
 
 
 def table_columns(table: np.ndarray) -> np.ndarray:
@@ -235,3 +239,115 @@ def step_taps_perm(grad_q, cols, cls, taps):  # pragma: no cover - compiled
             block = np.uint64((p * blocks + s // 8) * 72)  # lanes s..s+7; s+8..s+15 are the next block
             _taps16(grad0 + cell * u4, plane, cls0 + cell * u4, cols0, taps0 + block * u4,
                     taps0 + (block + np.uint64(72)) * u4)
+
+
+# --- the belief filter's forward --------------------------------------------------------------------------------
+
+FILTER_COLUMNS = 80  # C*A table columns in five 512-bit registers per tap (16 classes x 5 actions)
+
+
+def filter_usable(num_columns: int, batch: int, dtype=np.float32) -> bool:
+    """Whether ``filter_forward_perm`` can run here: a kept several-class forward with C*A <= 80, B >= 16, float32."""
+    return _enabled(dtype) and num_columns <= FILTER_COLUMNS and batch >= LANES
+
+
+def filter_columns(flat: np.ndarray) -> np.ndarray:
+    """flat (9, C*A) -> (9, 80) C-contiguous, the columns past C*A zero (never selected)."""
+    out = np.zeros((9, FILTER_COLUMNS), flat.dtype)
+    out[:, :flat.shape[1]] = flat
+    return out
+
+
+@intrinsic
+def _filter16(typingctx, xs, idxs, tabs, z, pred, cur, total, w, w_stride, fresh):
+    """One filter step for 16 lanes of a cell, as ``cpu_kernels._filter_step_keep`` computes it: the weights
+    k_n = tabs[n, col_n] (col_n the 16 lanes' columns at idxs[n], < 80) from three permutes over the tap's five
+    registers, stored at w + n * w_stride; pred = ((0 + k_0 x_0) + k_1 x_1) + ... (no FMA), cur = pred * z, and
+    total (16 float64) += cur for the lanes from ``fresh`` on (those before it were counted by the vector before,
+    which this one overlaps)."""
+    sig = types.void(xs, idxs, tabs, z, pred, cur, total, w, w_stride, fresh)
+
+    def codegen(context, builder, signature, args):
+        xs_, idxs_, tabs_, z_, pred_, cur_, total_, w_, w_stride_, fresh_ = args
+        perm = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V16F, [_V16F, _V16I]),
+                                              "llvm.x86.avx512.permvar.sf.512")
+        perm2 = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V16F, [_V16F, _V16I, _V16F]),
+                                               "llvm.x86.avx512.vpermi2var.ps.512")
+        acc = ir.Constant(_V16F, [0.0] * LANES)
+        for n in range(9):
+            x = _load(builder, builder.extract_value(xs_, n), _V16F)
+            idx = _load(builder, builder.extract_value(idxs_, n), _V16I)
+            regs = [_load(builder, _offset(builder, tabs_, 320 * n + 64 * j), _V16F) for j in range(5)]
+            low = builder.call(perm2, [regs[0], idx, regs[1]])  # columns 0-31
+            mid = builder.call(perm2, [regs[2], idx, regs[3]])  # 32-63 (the index's bits 0-4)
+            high = builder.call(perm, [regs[4], idx])  # 64-79 (bits 0-3)
+            k = builder.select(builder.icmp_unsigned(">=", idx, ir.Constant(_V16I, [32] * LANES)), mid, low)
+            k = builder.select(builder.icmp_unsigned(">=", idx, ir.Constant(_V16I, [64] * LANES)), high, k)
+            _store(builder, k, builder.add(w_, builder.mul(w_stride_, ir.Constant(_I64, n))))
+            acc = builder.fadd(acc, builder.fmul(k, x))
+        _store(builder, acc, pred_)
+        u = builder.fmul(acc, _load(builder, z_, _V16F))
+        _store(builder, u, cur_)
+        v16d = ir.VectorType(ir.DoubleType(), LANES)
+        before = _load(builder, total_, v16d)
+        after = builder.fadd(before, builder.fpext(u, v16d))
+        lane = ir.Constant(ir.VectorType(_I64, LANES), list(range(LANES)))
+        fresh_v = builder.shuffle_vector(
+            builder.insert_element(ir.Constant(ir.VectorType(_I64, LANES), ir.Undefined), fresh_,
+                                   ir.Constant(ir.IntType(32), 0)),
+            ir.Constant(ir.VectorType(_I64, LANES), ir.Undefined), ir.Constant(_V16I, [0] * LANES))
+        _store(builder, builder.select(builder.icmp_unsigned(">=", lane, fresh_v), after, before), total_)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@kernel
+def _filter_step_perm(tabs, col, nbt, exact, prev, z_t, pred_t, cur, total, w_t):  # pragma: no cover - compiled
+    """``cpu_kernels._filter_step_keep`` 16 lanes at a time with ``_filter16``: the same weights into w_t (P, 9, B),
+    the same sums in the same order (total per lane over the cells in turn): the same bits."""
+    cells, batch = z_t.shape
+    for b in range(batch):
+        total[b] = 0
+    u4, u8 = np.uint64(4), np.uint64(8)
+    prev0, col0, tabs0, z0 = (np.uint64(prev.ctypes.data), np.uint64(col.ctypes.data), np.uint64(tabs.ctypes.data),
+                              np.uint64(z_t.ctypes.data))
+    pred0, cur0, total0, w0 = (np.uint64(pred_t.ctypes.data), np.uint64(cur.ctypes.data),
+                               np.uint64(total.ctypes.data), np.uint64(w_t.ctypes.data))
+    row = np.uint64(batch * 4)  # bytes between w_t's taps
+    for p in range(cells):
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = (nbt[p, 0] * batch, nbt[p, 1] * batch, nbt[p, 2] * batch,
+                                              nbt[p, 3] * batch, nbt[p, 4] * batch, nbt[p, 5] * batch,
+                                              nbt[p, 6] * batch, nbt[p, 7] * batch, nbt[p, 8] * batch)
+        own = p * batch
+        for start in range(0, batch, 16):
+            s = min(start, batch - 16)
+            xs = (prev0 + np.uint64(r0 + s) * u4, prev0 + np.uint64(r1 + s) * u4, prev0 + np.uint64(r2 + s) * u4,
+                  prev0 + np.uint64(r3 + s) * u4, prev0 + np.uint64(r4 + s) * u4, prev0 + np.uint64(r5 + s) * u4,
+                  prev0 + np.uint64(r6 + s) * u4, prev0 + np.uint64(r7 + s) * u4, prev0 + np.uint64(r8 + s) * u4)
+            if exact:  # each tap's column is its source cell's
+                idxs = (col0 + np.uint64(r0 + s) * u4, col0 + np.uint64(r1 + s) * u4, col0 + np.uint64(r2 + s) * u4,
+                        col0 + np.uint64(r3 + s) * u4, col0 + np.uint64(r4 + s) * u4, col0 + np.uint64(r5 + s) * u4,
+                        col0 + np.uint64(r6 + s) * u4, col0 + np.uint64(r7 + s) * u4, col0 + np.uint64(r8 + s) * u4)
+            else:  # the cell's own
+                c = col0 + np.uint64(own + s) * u4
+                idxs = (c, c, c, c, c, c, c, c, c)
+            cell = np.uint64(own + s)
+            _filter16(xs, idxs, tabs0, z0 + cell * u4, pred0 + cell * u4, cur0 + cell * u4,
+                      total0 + np.uint64(s) * u8, w0 + np.uint64(p * 9 * batch + s) * u4, row, np.int64(start - s))
+
+
+@kernel
+def filter_forward_perm(tabs, num_actions, classes, nb, actions, z_obs, beliefs, exact, pred, sums,
+                        wts):  # pragma: no cover - compiled
+    """``cpu_kernels.filter_forward`` with several classes and the weights kept (wts (T, P, 9, B)), the weights
+    looked up in ``tabs`` (``filter_columns``) by permutes. B >= 16; the other arguments as there."""
+    steps = actions.shape[0]
+    cells, batch = z_obs.shape[1], z_obs.shape[2]
+    total = np.empty(batch, np.float64)
+    col = np.empty((cells + 1, batch), np.uint32)
+    nbt = np.ascontiguousarray(nb.T)  # (P, 9)
+    for t in range(steps):
+        _columns(classes, actions[t], num_actions, col)
+        _filter_step_perm(tabs, col, nbt, exact, beliefs[t], z_obs[t], pred[t], beliefs[t + 1], total, wts[t])
+        _normalise_step(beliefs[t + 1], cells, total, sums[t])

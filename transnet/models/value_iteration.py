@@ -36,7 +36,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from transnet.models.backend import CPU, cpu_kernels, use_fused
+from transnet.models.backend import CPU, cpu_kernels, cpu_permute, use_fused
 from transnet.models.transition import neighbour_index
 
 
@@ -131,8 +131,9 @@ def fused_forward(reward: np.ndarray, table: np.ndarray, classes: np.ndarray, he
         kern = table[0].reshape(1, num_actions, 9, 1)
     elif bool((classes == classes[:, :1]).all()):  # one map for the whole batch (e.g. a realistic map's scenarios)
         kern = kernels.cell_kernels(table, np.ascontiguousarray(classes_np[:, :1]))  # (P, A, 9, 1)
-    elif k >= 2 and _permute() is not None and _permute().usable(table.shape[0], num_actions, lanes):
-        perm = (_permute().table_columns(table), classes_np.astype(np.int32))
+    elif (k >= 2 and reward.dtype == table.dtype and cpu_permute() is not None
+          and cpu_permute().usable(table.shape[0], num_actions, lanes, table.dtype)):
+        perm = (cpu_permute().table_columns(table), classes_np.astype(np.int32))
         kern = np.zeros((1, 1, num_actions * 9, LANE_BLOCK), table.dtype)  # a per-lane placeholder (vi_backward)
     else:
         kern = kernels.cell_kernels_blocked(table, classes_np)  # (P, lanes/8, A*9, 8)
@@ -143,7 +144,7 @@ def fused_forward(reward: np.ndarray, table: np.ndarray, classes: np.ndarray, he
     q_out = np.empty((num_actions, cells, lanes), table.dtype)
     nb = _neighbours(height, width, False)
     if perm is not None:
-        _permute().vi_forward_perm(_pad_lanes(reward, lanes), perm[0], perm[1], nb, k, values, best, q_out)
+        cpu_permute().vi_forward_perm(_pad_lanes(reward, lanes), perm[0], perm[1], nb, k, values, best, q_out)
     else:
         kernels.vi_forward(_pad_lanes(reward, lanes), kern, nb, k, values, best, q_out)
     state = (table, kern, classes_np, values, best, height, width, perm) if keep else None
@@ -160,28 +161,12 @@ def fused_backward(state, grad_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     grad_table = np.zeros(table.shape, grad_q.dtype)
     if perm is not None:  # step K's taps from the table columns (vi_backward has only a placeholder kern)
         step_taps = np.zeros((cells + 1) * (lanes // LANE_BLOCK) * 9 * LANE_BLOCK, grad_q.dtype)
-        _permute().step_taps_perm(grad_np, perm[0], perm[1], step_taps)
+        cpu_permute().step_taps_perm(grad_np, perm[0], perm[1], step_taps)
     else:
         step_taps = np.zeros(0, grad_q.dtype)
     cpu_kernels().vi_backward(grad_np, table, kern, classes_np, _neighbours(height, width, False),
                               _neighbours(height, width, True), values, best, grad_reward, grad_table, step_taps)
     return (grad_reward if lanes == batch else np.ascontiguousarray(grad_reward[..., :batch])), grad_table
-
-
-_PERMUTE = None
-
-
-def _permute():
-    """``cpu_permute`` (TransNet's per-lane kernels by permute on AVX-512), imported on first use, or None where it
-    cannot be imported (its numba or llvmlite lacks what it needs): the portable kernels run instead."""
-    global _PERMUTE
-    if _PERMUTE is None:
-        try:
-            from transnet.models import cpu_permute as module
-        except ImportError:
-            module = False
-        _PERMUTE = module
-    return _PERMUTE or None
 
 
 def _neighbours(height: int, width: int, mirrored: bool) -> np.ndarray:
