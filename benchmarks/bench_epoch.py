@@ -158,7 +158,10 @@ def probe_main(args: argparse.Namespace) -> None:
 def run_probe(tree: Path, threads: int) -> dict:
     env = dict(os.environ, PYTHONPATH=str(tree))
     proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--probe", "--threads", str(threads)],
-                          cwd=tree, env=env, capture_output=True, text=True, check=True)
+                          cwd=tree, env=env, capture_output=True, text=True)
+    if proc.returncode != 0:
+        tail = " | ".join(proc.stderr.strip().splitlines()[-3:])
+        raise SystemExit(f"bench_epoch: the kernel probe in {tree} failed ({sys.executable}): {tail}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
