@@ -90,8 +90,8 @@ def kernel(func=None, *, cache: bool = True, contract: bool = False, slp: bool =
     into vector ones: in ``_lane_table_gradient`` each lane adds into the nine adjacent taps of a table row, nine
     scalar read-modify-writes that become vector ones. Elementwise, so the same operations in the same order:
     the same bits (``test_kernels`` checks that the kernel is vectorised and matches the one compiled without it
-    bit for bit). Only where it was measured to help: on for every kernel, it slowed value iteration and gained
-    nothing per epoch (Zen 1). Set for the kernel's own compilation only (its callers and callees keep numba's
+    bit for bit). Only where it was measured to help: on for every kernel (``NUMBA_SLP_VECTORIZE=1``, Zen 1) it
+    gained nothing per epoch. Set for the kernel's own compilation only (its callers and callees keep numba's
     default); where the compiler hook is missing (another numba) the kernel compiles without it.
     """
     if func is None:  # @kernel(contract=True)

@@ -1,27 +1,30 @@
-"""TransNet's per-lane value-iteration kernels on AVX-512: the class lookup as an in-register permute.
+"""TransNet's per-lane kernel lookups on AVX-512: value iteration and the belief filter by in-register permutes.
 
-With per-lane classes (TransNet), each (cell, lane) has its own 45 kernels (A = 5 actions x 9 taps), the row of
-its class in the (C, A, 9) table. ``cpu_kernels`` materialises them (``cell_kernels_blocked``, 1.9 MB at
-B = 104, 10x10) and value iteration streams all of them from cache at every one of its K - 1 iterations: on a
-Zen 4 core that forward took about twice as long as QMDP-Net's, whose 45 kernels are broadcast from registers.
-With C <= 16 classes one column of the table (tap t of every class) fits one 512-bit register, and the kernels
-of 16 lanes for tap t are ``vpermps(classes of the lanes, column t)``: one instruction on data in L1, no
-per-lane kernel array at all. Measured in C on a Zen 4 core (B = 112, 10x10, K = 30): 0.49 ms per forward,
-against 0.93 ms for the materialised kernels and 0.46 ms for QMDP-Net's broadcast (a gather, ``vgatherdps``,
-instead of the permute: 5.3 ms).
+With per-lane classes (TransNet), each (cell, lane) has its own 45 value-iteration kernels (A = 5 actions x 9
+taps), the row of its class in the (C, A, 9) table. ``cpu_kernels`` materialises them (``cell_kernels_blocked``,
+1.9 MB at B = 104, 10x10) and value iteration streams all of them from cache at every one of its K - 1
+iterations: on a Zen 4 core that forward took about twice as long as QMDP-Net's, whose 45 kernels are broadcast
+from registers. With C <= 16 classes one column of the table (tap t of every class) fits one 512-bit register,
+and the kernels of 16 lanes for tap t are ``vpermps(classes of the lanes, column t)``: one instruction on data in
+L1, no per-lane kernel array at all. Measured in C on a Zen 4 core (B = 112, 10x10, K = 30): 0.49 ms per
+forward, against 0.93 ms for the materialised kernels and 0.46 ms for QMDP-Net's broadcast (a gather,
+``vgatherdps``, instead of the permute: 5.3 ms). The filter's weights are table[class, action, tap] per (cell,
+lane), one of C*A <= 80 columns per tap: five registers, looked up with two two-register permutes
+(``vpermi2ps``), one one-register permute and two selects instead of nine scalar gathers per lane.
 
-The permute is an x86 intrinsic that numba does not expose, so the vector body of a 16-lane step is written in
-LLVM IR (``numba.extending.intrinsic``) and the loops around it are ordinary numba kernels. It computes what
-``cpu_kernels._vi5_lane_max`` / ``_vi5_lane_q`` / ``_vi5_step_taps`` compute, with the same operations in the
-same order (the forward's multiply-adds contracted into the same FMA chain, the step-K taps as separate
-multiplies and adds), so the same bits; ``tests/test_kernels.py`` checks it against them where the CPU has
-AVX-512.
+The permutes are x86 intrinsics that numba does not expose, so the vector body of a 16-lane step is written in
+LLVM IR (``numba.extending.intrinsic``) and the loops around it are ordinary numba kernels. They compute what
+``cpu_kernels._vi5_lane_max`` / ``_vi5_lane_q`` / ``_vi5_step_taps`` / ``_filter_step_keep`` compute, with the same
+operations in the same order (value iteration's multiply-adds contracted into the same FMA chain, step K's taps
+and the filter's sums as separate multiplies and adds), so the same bits; ``tests/test_kernels.py`` checks it
+against them where the CPU has AVX-512.
 
-Used by ``value_iteration.fused_forward/backward`` when ``usable``: the host has AVX-512F (checked once; a
-kernel that calls the intrinsic is compiled only when called, so other machines never compile it), A = 5,
-C <= 16, at least 16 lanes, and ``$TRANSNET_AVX512`` is not "0" (set it to compare the two paths). Lanes are
-taken 16 at a time; when B is not a multiple of 16 the last vector starts at B - 16 and overlaps the one before,
-recomputing a few lanes to the same values.
+Used by ``value_iteration.fused_forward/backward`` when ``usable`` and by ``belief_filter`` when
+``filter_usable``: the host has AVX-512F (checked once; a kernel that calls an intrinsic is compiled only when
+called, so other machines never compile it), float32, A = 5 and C <= 16, at least 16 lanes, and
+``$TRANSNET_AVX512`` is not "0" (set it to compare the two paths). Lanes are taken 16 at a time; when B is not a
+multiple of 16 the last vector starts at B - 16 and overlaps the one before, recomputing a few lanes to the same
+values (the filter's per-lane sums are masked there so that no lane is added twice).
 """
 
 from __future__ import annotations
