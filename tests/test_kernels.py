@@ -438,7 +438,8 @@ def test_permute_value_iteration_gives_the_portable_kernels_bits(monkeypatch, ba
         monkeypatch.setenv("TRANSNET_AVX512", flag)
         q, state = vi.fused_forward(reward, table, classes, height, width, k, True)
         assert (state[-1] is not None) == (flag == "1")  # the path taken
-        out[flag] = (q, state[3], state[4], *vi.fused_backward(state, grad_q))
+        q_alone, _ = vi.fused_forward(reward, table, classes, height, width, k, False)  # evaluation: rows ping-pong
+        out[flag] = (q, q_alone, state[3], state[4], *vi.fused_backward(state, grad_q))
     for fast, portable in zip(out["1"], out["0"]):
         assert fast.dtype == portable.dtype and np.array_equal(fast.view(np.uint8), portable.view(np.uint8))
     assert not cpu_permute.usable(17, 5, 104) and not cpu_permute.usable(16, 4, 104)  # 17 classes, 4 actions
