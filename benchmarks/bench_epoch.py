@@ -179,15 +179,25 @@ def ensure_dataset(data_dir: Path, domain: str, envs: int, per_env: int) -> Path
     return path
 
 
+def tree_env(tree: Path) -> dict:
+    """The environment of a process that runs ``tree``'s package with its default kernel choice."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    env.pop("TRANSNET_KERNELS", None)
+    return env
+
+
+def train_args(data: Path, model: str, run_dir: Path, epochs: int, threads: int) -> list[str]:
+    """``transnet train``'s arguments for a fresh run of 1 + ``epochs`` epochs (seed 0, no snapshots, CPU)."""
+    return ["train", "--data", str(data), "--model", model, "--out-dir", str(run_dir), "--seed", "0",
+            "--threads", str(threads), "--max-epochs", str(epochs + 1), "--snapshot-every", "100000",
+            "--no-progress", "--device", "cpu"]
+
+
 def train_epochs(tree: Path, data: Path, model: str, epochs: int, threads: int, scratch: Path) -> list[float]:
     """Seconds of each epoch of a fresh ``train`` run of 1 + ``epochs`` epochs, the first dropped."""
     out = Path(tempfile.mkdtemp(dir=scratch))
-    env = dict(os.environ, PYTHONPATH=str(tree))
-    env.pop("TRANSNET_KERNELS", None)
-    subprocess.run([sys.executable, "-m", "transnet", "train", "--data", str(data), "--model", model,
-                    "--out-dir", str(out / "run"), "--seed", "0", "--threads", str(threads),
-                    "--max-epochs", str(epochs + 1), "--snapshot-every", "100000", "--no-progress", "--device", "cpu"],
-                   cwd=tree, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    subprocess.run([sys.executable, "-m", "transnet", *train_args(data, model, out / "run", epochs, threads)],
+                   cwd=tree, env=tree_env(tree), check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     with open(out / "run" / "log.csv", newline="") as f:
         cumulative = [float(row["seconds"]) for row in csv.DictReader(f)]
     per_epoch = [b - a for a, b in zip([0.0] + cumulative[:-1], cumulative)]
@@ -226,16 +236,13 @@ class GatedRun:
         out = Path(tempfile.mkdtemp(dir=scratch))
         self.label = f"{model} in {tree}"
         self.err_path = out / "stderr.txt"
-        env = dict(os.environ, PYTHONPATH=str(tree))
-        env.pop("TRANSNET_KERNELS", None)
         r, w = os.pipe()
         with open(self.err_path, "w") as err:
             self.proc = subprocess.Popen(
-                [sys.executable, str(Path(__file__).resolve()), "--gate", str(w), "train", "--data", str(data),
-                 "--model", model, "--out-dir", str(out / "run"), "--seed", "0", "--threads", str(threads),
-                 "--max-epochs", str(epochs + 1), "--snapshot-every", "100000", "--no-progress", "--device", "cpu"],
-                cwd=tree, env=env, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=err, pass_fds=(w,),
-                text=True)
+                [sys.executable, str(Path(__file__).resolve()), "--gate", str(w),
+                 *train_args(data, model, out / "run", epochs, threads)],
+                cwd=tree, env=tree_env(tree), stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=err,
+                pass_fds=(w,), text=True)
         os.close(w)
         self.reports = os.fdopen(r)
         self.seconds = 0.0
@@ -243,9 +250,7 @@ class GatedRun:
     def wait_epoch(self) -> float:
         line = self.reports.readline()
         if not line:
-            rc = self.proc.wait()
-            tail = self.err_path.read_text().strip().splitlines()[-5:]
-            raise RuntimeError(f"bench_epoch: train ({self.label}) exited with {rc}: " + " | ".join(tail))
+            raise self._failed(self.proc.wait())
         cumulative = float(line)
         seconds, self.seconds = cumulative - self.seconds, cumulative
         return seconds
@@ -260,10 +265,12 @@ class GatedRun:
         self.proc.stdin.write("go\n")
         self.proc.stdin.close()
         if self.proc.wait() != 0:
-            tail = self.err_path.read_text().strip().splitlines()[-5:]
-            raise RuntimeError(f"bench_epoch: train ({self.label}) exited with {self.proc.returncode}: "
-                               + " | ".join(tail))
+            raise self._failed(self.proc.returncode)
         self.reports.close()
+
+    def _failed(self, rc: int) -> RuntimeError:
+        tail = self.err_path.read_text().strip().splitlines()[-5:]
+        return RuntimeError(f"bench_epoch: train ({self.label}) exited with {rc}: " + " | ".join(tail))
 
     def kill(self) -> None:
         if self.proc.poll() is None:
