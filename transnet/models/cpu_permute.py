@@ -97,18 +97,26 @@ def _offset(builder, addr, nbytes):
     return builder.add(addr, ir.Constant(_I64, nbytes))
 
 
+def _declare(builder, name, result, *params):
+    """The LLVM intrinsic ``name`` (result and parameter types), declared once per module."""
+    return cgutils.get_or_insert_function(builder.module, ir.FunctionType(result, list(params)), name)
+
+
+def _permvar(builder):
+    """``vpermps`` zmm: result[i] = table[idx[i] & 15], called as (table, idx)."""
+    return _declare(builder, "llvm.x86.avx512.permvar.sf.512", _V16F, _V16F, _V16I)
+
+
 def _kernels(builder, idx, cols):
     """The 45 kernels of 16 lanes, in order a*9 + n: vpermps(idx, column) each."""
-    perm = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V16F, [_V16F, _V16I]),
-                                          "llvm.x86.avx512.permvar.sf.512")
+    perm = _permvar(builder)
     return [builder.call(perm, [_load(builder, _offset(builder, cols, 64 * t), _V16F), idx]) for t in range(45)]
 
 
 def _q_values(builder, xs, reward, reward_stride, idx, cols):
     """Q(a) = R(a) + sum_n K(a, n) x_n for the 5 actions, as the FMA chain that ``kernel(contract=True)`` gives
     ``_vi5_lane_*`` (R first, then the taps in order)."""
-    fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V16F, [_V16F, _V16F, _V16F]),
-                                         "llvm.fma.v16f32")
+    fma = _declare(builder, "llvm.fma.v16f32", _V16F, _V16F, _V16F, _V16F)
     x = [_load(builder, addr, _V16F) for addr in xs]
     kern = _kernels(builder, _load(builder, idx, _V16I), cols)
     qs = []
@@ -272,10 +280,8 @@ def _filter16(typingctx, xs, idxs, tabs, z, pred, cur, total, w, w_stride, fresh
 
     def codegen(context, builder, signature, args):
         xs_, idxs_, tabs_, z_, pred_, cur_, total_, w_, w_stride_, fresh_ = args
-        perm = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V16F, [_V16F, _V16I]),
-                                              "llvm.x86.avx512.permvar.sf.512")
-        perm2 = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V16F, [_V16F, _V16I, _V16F]),
-                                               "llvm.x86.avx512.vpermi2var.ps.512")
+        perm = _permvar(builder)
+        perm2 = _declare(builder, "llvm.x86.avx512.vpermi2var.ps.512", _V16F, _V16F, _V16I, _V16F)  # 32 entries
         acc = ir.Constant(_V16F, [0.0] * LANES)
         for n in range(9):
             x = _load(builder, builder.extract_value(xs_, n), _V16F)

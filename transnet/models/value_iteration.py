@@ -126,14 +126,15 @@ def fused_forward(reward: np.ndarray, table: np.ndarray, classes: np.ndarray, he
     num_actions, cells, batch = reward.shape
     lanes = -(-batch // LANE_BLOCK) * LANE_BLOCK
     classes_np = _pad_lanes(classes, lanes)
+    permute = cpu_permute()
     perm = None  # (table columns, classes as int32) where cpu_permute looks the per-lane kernels up
     if table.shape[0] == 1:  # QMDP-Net: one kernel per action everywhere
         kern = table[0].reshape(1, num_actions, 9, 1)
     elif bool((classes == classes[:, :1]).all()):  # one map for the whole batch (e.g. a realistic map's scenarios)
         kern = kernels.cell_kernels(table, np.ascontiguousarray(classes_np[:, :1]))  # (P, A, 9, 1)
-    elif (k >= 2 and reward.dtype == table.dtype and cpu_permute() is not None
-          and cpu_permute().usable(table.shape[0], num_actions, lanes, table.dtype)):
-        perm = (cpu_permute().table_columns(table), classes_np.astype(np.int32))
+    elif (k >= 2 and reward.dtype == table.dtype and permute is not None
+          and permute.usable(table.shape[0], num_actions, lanes, table.dtype)):
+        perm = (permute.table_columns(table), classes_np.astype(np.int32))
         kern = np.zeros((1, 1, num_actions * 9, LANE_BLOCK), table.dtype)  # a per-lane placeholder (vi_backward)
     else:
         kern = kernels.cell_kernels_blocked(table, classes_np)  # (P, lanes/8, A*9, 8)
@@ -144,7 +145,7 @@ def fused_forward(reward: np.ndarray, table: np.ndarray, classes: np.ndarray, he
     q_out = np.empty((num_actions, cells, lanes), table.dtype)
     nb = _neighbours(height, width, False)
     if perm is not None:
-        cpu_permute().vi_forward_perm(_pad_lanes(reward, lanes), perm[0], perm[1], nb, k, values, best, q_out)
+        permute.vi_forward_perm(_pad_lanes(reward, lanes), perm[0], perm[1], nb, k, values, best, q_out)
     else:
         kernels.vi_forward(_pad_lanes(reward, lanes), kern, nb, k, values, best, q_out)
     state = (table, kern, classes_np, values, best, height, width, perm) if keep else None
